@@ -1,0 +1,22 @@
+"""depthcache_jax: DepthCache, depth-guided visual-token compression for pi0.5-style VLAs, in JAX.
+
+Public API (pure functions over pytrees; the config is a static, hashable argument)::
+
+    cfg = DepthCacheConfig()                      # pi0.5: third-person + wrist, 16x16x2048 each
+    state = init(cfg)
+    reduced, state = jax.jit(step, static_argnums=0)(cfg, state, frame)
+    tokens, mask, positions = compact(reduced, capacity=384)
+"""
+
+from depthcache_jax.config import ActionLayout, DepthCacheConfig, ViewSpec, ablation
+from depthcache_jax.types import CacheState, Frame, Reduced
+
+__all__ = [
+    "ActionLayout",
+    "CacheState",
+    "DepthCacheConfig",
+    "Frame",
+    "Reduced",
+    "ViewSpec",
+    "ablation",
+]

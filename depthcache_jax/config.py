@@ -1,0 +1,287 @@
+"""Static configuration of the DepthCache compressor.
+
+Everything here is a frozen, hashable dataclass so that it can be passed to `jax.jit` as a static
+argument: changing a field recompiles, carrying the same config never does. Defaults are the paper's
+(Sec. III, IV-A) where it gives one; where it is silent the default is ours and the field's comment
+says "[gap]" (see `shared/reference/method.md`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+PRIMARY: Literal["primary"] = "primary"
+AUXILIARY: Literal["auxiliary"] = "auxiliary"
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewSpec:
+    """One camera view as the compressor sees it.
+
+    Attributes:
+      name: camera name (openpi's ``base_0_rgb``, ``left_wrist_0_rgb``, ...).
+      role: ``"primary"`` (the third-person view: full DepthCache cycle) or ``"auxiliary"`` (a wrist
+        view: the two-state machine of Sec. III-C).
+      grid: patch grid ``(rows, cols)``; the view has ``rows * cols`` tokens in raster order.
+      token_dim: width of each token (2048 for pi0.5 after the SigLIP head).
+      depth_shape: pixel resolution ``(H, W)`` of the view's depth map, or ``None`` when the view has
+        no depth (allowed for auxiliary views only). ``H`` and ``W`` must be multiples of ``grid``.
+    """
+
+    name: str
+    role: Literal["primary", "auxiliary"] = PRIMARY
+    grid: tuple[int, int] = (16, 16)
+    token_dim: int = 2048
+    depth_shape: tuple[int, int] | None = (224, 224)
+
+    def __post_init__(self):
+        if self.role not in (PRIMARY, AUXILIARY):
+            raise ValueError(
+                f"ViewSpec {self.name!r}: role must be 'primary' or 'auxiliary', got {self.role!r}"
+            )
+        if len(self.grid) != 2 or min(self.grid) < 1:
+            raise ValueError(
+                f"ViewSpec {self.name!r}: grid must be two positive ints, got {self.grid}"
+            )
+        if self.depth_shape is None:
+            if self.role == PRIMARY:
+                raise ValueError(f"ViewSpec {self.name!r}: the primary view needs a depth_shape")
+        else:
+            rows, cols = self.grid
+            height, width = self.depth_shape
+            if height % rows or width % cols:
+                raise ValueError(
+                    f"ViewSpec {self.name!r}: depth_shape {self.depth_shape} is not a multiple of "
+                    f"grid {self.grid}"
+                )
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    @property
+    def patch_pixels(self) -> tuple[int, int]:
+        """Pixels per patch ``(ph, pw)`` of the depth map."""
+        assert self.depth_shape is not None
+        return self.depth_shape[0] // self.grid[0], self.depth_shape[1] // self.grid[1]
+
+
+def pi05_views(
+    resolution: int = 224, grid: int = 16, token_dim: int = 2048
+) -> tuple[ViewSpec, ...]:
+    """pi0.5's two-camera layout: the third-person view and the (left) wrist view."""
+    return (
+        ViewSpec("base_0_rgb", PRIMARY, (grid, grid), token_dim, (resolution, resolution)),
+        ViewSpec("left_wrist_0_rgb", AUXILIARY, (grid, grid), token_dim, (resolution, resolution)),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionLayout:
+    """Which dimensions of an action vector mean what (default: LIBERO's 7-D end-effector delta).
+
+    Attributes:
+      action_dim: length of one action vector.
+      translation: indices of the end-effector translation deltas (x, y, z).
+      gripper: index of the gripper command (LIBERO: -1 open, +1 closed).
+    """
+
+    action_dim: int = 7
+    translation: tuple[int, ...] = (0, 1, 2)
+    gripper: int = 6
+
+    def __post_init__(self):
+        dims = (*self.translation, self.gripper)
+        if any(not 0 <= d < self.action_dim for d in dims):
+            raise ValueError(
+                f"ActionLayout: indices {dims} out of range for action_dim={self.action_dim}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthCacheConfig:
+    """Static configuration of DepthCache (hashable; pass as a static argument).
+
+    ``DepthCacheConfig()`` is pi0.5's two-camera layout: a primary third-person view and one wrist
+    view, each 16x16 patches of width 2048 from 224² images, with depth at 224².
+
+    Attributes (paper symbol in brackets):
+      views: the camera views in model order; exactly one is primary.
+      warmup_frames [N]: frames of uncompressed pass-through that accumulate attention.
+      num_regions [K]: K-Means clusters over the depth of unprotected patches.
+      merge_window [W]: frames over which merging is spread, eq. (2) (η = 1/W).
+      r_min: merge ratio of the nearest region, eq. (1). [gap] The paper does not give it: 0.1.
+      r_max: merge ratio of the farthest region, eq. (1).
+      attention_std: P_att threshold is μ + attention_std·σ of the accumulated attention (paper: 1).
+      edge_threshold [τ_edge]: a patch is a depth edge if the largest depth jump between adjacent
+        valid pixels inside it exceeds this. [gap] 0.03, i.e. a 3% relative jump when
+        ``edge_relative`` (|Δd|/d), metres otherwise.
+      edge_relative: use the relative jump |Δd|/min(d) so one τ_edge works near and far. [gap]
+      depth_reduce: pixel → patch depth, ``"median"`` or ``"mean"`` of the valid pixels. [gap]
+      min_valid_fraction: a patch whose valid-pixel fraction is below this has unknown depth and
+        goes to its own region at r_min, is never an edge, counts as static and is ignored by
+        re-initialization. [gap] 0.25.
+      kmeans_iters: Lloyd iterations of the deterministic 1-D K-Means (quantile init). [gap] 10.
+      static_eps [ε]: a patch is static if its depth range over the history is below this (metres).
+        [gap] 0.01.
+      history_len: depth-history ring buffer length (frames). [gap] None → W.
+      restore_fraction [γ]: restore a region when its non-static fraction exceeds this, eq. (3).
+        [gap] 0.3.
+      reinit_threshold [δ_reinit]: re-initialize when the mean |d(t) − d(t_init)| over P_att exceeds
+        this (metres), eq. (4). [gap] 0.02.
+      uniform_ratio: the single merge ratio used when ``use_depth_partition`` is off. [gap] 0.4, the
+        midpoint of [r_min, r_max], so the ablation removes a similar share of tokens.
+      merge_rounds: bipartite rounds per frame. [gap] None → the fewest rounds that can reach the
+        frame's largest scheduled share (1 with progressive merging, 2 in one-shot mode).
+      aux_motion_high: mean end-effector translation per action step above which the chunk is
+        "in transit" (→ Merge when the gripper is stable). [gap] 0.3 (LIBERO actions are scaled to
+        [-1, 1]).
+      aux_motion_low: mean translation below which the chunk is "small motion" (→ Full-View when
+        the gripper changes). [gap] 0.15.
+      aux_gripper_change: the gripper "changes" within the chunk when its range exceeds this. [gap] 0.5.
+      aux_merge_ratio: share of wrist tokens removed in the Merge state. [gap] 0.75.
+      actions: layout of the action vector.
+      use_depth_partition / use_protection / use_progressive / use_restore / use_reinit /
+      use_auxiliary: one switch per component; turning one off is exactly the paper's ablation.
+    """
+
+    views: tuple[ViewSpec, ...] = dataclasses.field(default_factory=pi05_views)
+    warmup_frames: int = 5
+    num_regions: int = 3
+    merge_window: int = 5
+    r_min: float = 0.1
+    r_max: float = 0.7
+    attention_std: float = 1.0
+    edge_threshold: float = 0.03
+    edge_relative: bool = True
+    depth_reduce: Literal["median", "mean"] = "median"
+    min_valid_fraction: float = 0.25
+    kmeans_iters: int = 10
+    static_eps: float = 0.01
+    history_len: int | None = None
+    restore_fraction: float = 0.3
+    reinit_threshold: float = 0.02
+    uniform_ratio: float = 0.4
+    merge_rounds: int | None = None
+    aux_motion_high: float = 0.3
+    aux_motion_low: float = 0.15
+    aux_gripper_change: float = 0.5
+    aux_merge_ratio: float = 0.75
+    actions: ActionLayout = dataclasses.field(default_factory=ActionLayout)
+    use_depth_partition: bool = True
+    use_protection: bool = True
+    use_progressive: bool = True
+    use_restore: bool = True
+    use_reinit: bool = True
+    use_auxiliary: bool = True
+
+    def __post_init__(self):
+        roles = [v.role for v in self.views]
+        if roles.count(PRIMARY) != 1:
+            raise ValueError(
+                f"DepthCacheConfig.views: exactly one primary view needed, got roles {roles}"
+            )
+        if len({v.name for v in self.views}) != len(self.views):
+            raise ValueError("DepthCacheConfig.views: view names must be unique")
+        for name in ("warmup_frames", "num_regions", "merge_window", "kmeans_iters"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DepthCacheConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("r_min", "r_max", "uniform_ratio", "aux_merge_ratio", "restore_fraction"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"DepthCacheConfig.{name} must be in [0, 1], got {value}")
+        if self.r_min > self.r_max:
+            raise ValueError(f"DepthCacheConfig: r_min={self.r_min} > r_max={self.r_max}")
+        if self.depth_reduce not in ("median", "mean"):
+            raise ValueError(
+                f"DepthCacheConfig.depth_reduce: 'median' or 'mean', got {self.depth_reduce!r}"
+            )
+        if self.history_len is not None and self.history_len < 2:
+            raise ValueError(f"DepthCacheConfig.history_len must be >= 2, got {self.history_len}")
+        if self.merge_rounds is not None and self.merge_rounds < 1:
+            raise ValueError(f"DepthCacheConfig.merge_rounds must be >= 1, got {self.merge_rounds}")
+
+    # ---- derived static quantities -------------------------------------------------------------
+    @property
+    def primary_index(self) -> int:
+        return next(i for i, v in enumerate(self.views) if v.role == PRIMARY)
+
+    @property
+    def primary(self) -> ViewSpec:
+        return self.views[self.primary_index]
+
+    @property
+    def auxiliary_indices(self) -> tuple[int, ...]:
+        return tuple(i for i, v in enumerate(self.views) if v.role == AUXILIARY)
+
+    @property
+    def view_offsets(self) -> tuple[int, ...]:
+        """Start of each view's tokens in the concatenated sequence."""
+        offsets, total = [], 0
+        for view in self.views:
+            offsets.append(total)
+            total += view.num_patches
+        return tuple(offsets)
+
+    @property
+    def num_tokens(self) -> int:
+        """N_total: all views' patches together (the output capacity)."""
+        return sum(v.num_patches for v in self.views)
+
+    @property
+    def num_slots(self) -> int:
+        """Region slots in the state: K depth clusters plus one for patches of unknown depth."""
+        return self.num_regions + 1
+
+    @property
+    def history(self) -> int:
+        return self.history_len if self.history_len is not None else max(self.merge_window, 2)
+
+    @property
+    def rounds(self) -> int:
+        """Bipartite rounds per frame: one round removes at most half of a region's tokens."""
+        if self.merge_rounds is not None:
+            return self.merge_rounds
+        ratio = max(self.r_max, self.uniform_ratio)
+        # Progressive: the largest per-frame share of the *current* tokens is reached in the last
+        # frame of the window, (r/W) / (1 - r (W-1)/W); one-shot needs the whole ratio at once.
+        if self.use_progressive and self.merge_window > 1:
+            window = self.merge_window
+            share = (ratio / window) / max(1.0 - ratio * (window - 1) / window, 1e-6)
+        else:
+            share = ratio
+        share = min(share, 0.999)
+        return max(1, math.ceil(-math.log2(1.0 - share)))
+
+    @property
+    def aux_rounds(self) -> int:
+        """Bipartite rounds needed for the wrist view's Merge ratio in one frame."""
+        share = min(self.aux_merge_ratio, 0.999)
+        return max(1, math.ceil(-math.log2(1.0 - share))) if share > 0 else 1
+
+    def replace(self, **changes) -> DepthCacheConfig:
+        """A copy with some fields changed (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+
+# ---- the paper's ablations (Table IV), each one switch ------------------------------------------
+ABLATIONS: dict[str, dict] = {
+    "no_partition": {"use_depth_partition": False},
+    "no_protection": {"use_protection": False},
+    "no_progressive": {"use_progressive": False},
+    "no_reinit": {"use_reinit": False},
+    "no_aux": {"use_auxiliary": False},
+}
+
+
+def ablation(name: str, base: DepthCacheConfig | None = None) -> DepthCacheConfig:
+    """The named ablation of ``base`` (default config): ``no_partition``, ``no_protection``, ...
+
+    >>> ablation("no_progressive").use_progressive
+    False
+    """
+    if name not in ABLATIONS:
+        raise KeyError(f"unknown ablation {name!r}; known: {sorted(ABLATIONS)}")
+    return (base or DepthCacheConfig()).replace(**ABLATIONS[name])
