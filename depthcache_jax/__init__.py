@@ -8,8 +8,10 @@ Public API (pure functions over pytrees; the config is a static, hashable argume
     tokens, mask, positions = compact(reduced, capacity=384)
 """
 
+from depthcache_jax.cache import init, step
+from depthcache_jax.compact import compact, make_buckets, overflow_count, select_bucket
 from depthcache_jax.config import ActionLayout, DepthCacheConfig, ViewSpec, ablation
-from depthcache_jax.types import CacheState, Frame, Reduced
+from depthcache_jax.types import CacheState, Frame, Reduced, check_frame
 
 __all__ = [
     "ActionLayout",
@@ -19,4 +21,11 @@ __all__ = [
     "Reduced",
     "ViewSpec",
     "ablation",
+    "check_frame",
+    "compact",
+    "init",
+    "make_buckets",
+    "overflow_count",
+    "select_bucket",
+    "step",
 ]

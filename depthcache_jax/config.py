@@ -183,6 +183,9 @@ class DepthCacheConfig:
             raise ValueError(
                 f"DepthCacheConfig.views: exactly one primary view needed, got roles {roles}"
             )
+        if len({v.token_dim for v in self.views}) != 1:
+            dims = [v.token_dim for v in self.views]
+            raise ValueError(f"DepthCacheConfig.views: all views need one token_dim, got {dims}")
         if len({v.name for v in self.views}) != len(self.views):
             raise ValueError("DepthCacheConfig.views: view names must be unique")
         for name in ("warmup_frames", "num_regions", "merge_window", "kmeans_iters"):

@@ -1,0 +1,69 @@
+"""The auxiliary (wrist) view's two-state machine and its reduction (Sec. III-C).
+
+The wrist camera moves with the hand, so a cached topology is meaningless there. Instead the
+machine reads the last predicted action chunk (all H_a steps, so it switches *before* the motion):
+
+* **Merge** when the gripper command is stable over the chunk and end-effector motion is large
+  (transit / transport): the wrist view is reduced by a uniform bipartite merge, recomputed every
+  frame, at ``aux_merge_ratio``. [gap] The paper does not give this reduction.
+* **Full-View** when the gripper opens or closes within the chunk while motion is small (grasp /
+  release): every wrist token passes.
+* otherwise the state is kept (hysteresis between ``aux_motion_low`` and ``aux_motion_high``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from depthcache_jax.config import DepthCacheConfig
+from depthcache_jax.matching import merge_rounds
+from depthcache_jax.types import AUX_FULL, AUX_MERGE
+
+
+def chunk_signals(
+    cfg: DepthCacheConfig, actions: Float[Array, "H A"]
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """``(motion, gripper_range)`` of an action chunk.
+
+    motion: mean over the chunk of the end-effector translation norm per step (action units).
+    gripper_range: max − min of the gripper command over the chunk. Non-finite actions count as 0.
+    """
+    actions = jnp.nan_to_num(actions.astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    translation = actions[:, jnp.array(cfg.actions.translation)]
+    motion = jnp.linalg.norm(translation, axis=-1).mean()
+    gripper = actions[:, cfg.actions.gripper]
+    return motion, gripper.max() - gripper.min()
+
+
+def aux_transition(
+    cfg: DepthCacheConfig, mode: Int[Array, ""], actions: Float[Array, "H A"]
+) -> Int[Array, ""]:
+    """Next mode of the two-state machine given the last predicted chunk."""
+    motion, gripper_range = chunk_signals(cfg, actions)
+    stable = gripper_range <= cfg.aux_gripper_change
+    to_merge = stable & (motion > cfg.aux_motion_high)
+    to_full = (~stable) & (motion < cfg.aux_motion_low)
+    mode = jnp.where(to_merge, AUX_MERGE, jnp.where(to_full, AUX_FULL, mode))
+    return mode.astype(jnp.int32)
+
+
+def aux_reduce(
+    cfg: DepthCacheConfig, tokens: Float[Array, "N D"], mode: Int[Array, ""]
+) -> Int[Array, " N"]:
+    """The wrist view's topology for this frame: identity in Full-View, a uniform merge in Merge.
+
+    Merge removes ``⌊aux_merge_ratio · N⌋`` tokens by bipartite soft matching over the whole view
+    (one region, no protection), in as many rounds as the ratio needs.
+    """
+    num = tokens.shape[0]
+    identity = jnp.arange(num, dtype=jnp.int32)
+    wanted = jnp.full((1,), int(cfg.aux_merge_ratio * num + 1e-4), jnp.int32)
+
+    def merge():
+        region = jnp.zeros((num,), jnp.int32)
+        return merge_rounds(tokens, identity, region, wanted, cfg.aux_rounds)[0]
+
+    # At batch 1 the Full-View branch costs nothing; under vmap both run and one is selected.
+    return jax.lax.cond(mode == AUX_MERGE, merge, lambda: identity)

@@ -1,0 +1,227 @@
+"""DepthCache's `init` and `step`: the stages composed, and nothing else.
+
+One `step` is one model call. The primary view runs the cycle
+warmup (N frames, pass-through) → partition → progressive merge → change detection → (restore a
+region | re-initialize); every auxiliary view follows the two-state machine. Both phases are
+``lax.cond`` branches, so at batch 1 only the live branch runs and under ``vmap`` the result is the
+same select.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from depthcache_jax.auxiliary import aux_reduce, aux_transition
+from depthcache_jax.config import DepthCacheConfig
+from depthcache_jax.depth import edge_strength, patch_depth
+from depthcache_jax.matching import merge_rounds, reduce_views
+from depthcache_jax.partition import partition
+from depthcache_jax.protection import protection_set
+from depthcache_jax.schedule import (
+    moving_patches,
+    push_history,
+    regions_to_restore,
+    reinit_score,
+    scheduled_merges,
+)
+from depthcache_jax.types import AUX_FULL, MERGING, WARMUP, CacheState, Frame, Reduced, check_frame
+
+_COUNTER_MAX = 2**31 - 2
+
+
+def _bump(counter, amount=1):
+    """Saturating counter increment (counters never wrap)."""
+    return jnp.minimum(counter + amount, _COUNTER_MAX).astype(jnp.int32)
+
+
+def init(cfg: DepthCacheConfig) -> CacheState:
+    """The state before the first frame: warmup, identity topology, empty history, wrist Full-View.
+
+    Example:
+      >>> state = init(DepthCacheConfig())
+      >>> state.assignment.shape, state.depth_history.shape
+      ((256,), (5, 256))
+    """
+    patches = cfg.primary.num_patches
+    slots = cfg.num_slots
+    i32 = lambda: jnp.zeros((), jnp.int32)
+    return CacheState(
+        phase=jnp.asarray(WARMUP, jnp.int32),
+        frame=i32(),
+        warmup_count=i32(),
+        attention_sum=jnp.zeros((patches,), jnp.float32),
+        protected=jnp.zeros((patches,), bool),
+        attention_protected=jnp.zeros((patches,), bool),
+        region=jnp.zeros((patches,), jnp.int32),
+        region_depth=jnp.zeros((slots,), jnp.float32),
+        region_ratio=jnp.zeros((slots,), jnp.float32),
+        region_target=jnp.zeros((slots,), jnp.int32),
+        region_progress=jnp.zeros((slots,), jnp.int32),
+        region_merged=jnp.zeros((slots,), jnp.int32),
+        restored=jnp.zeros((slots,), bool),
+        assignment=jnp.arange(patches, dtype=jnp.int32),
+        depth_history=jnp.zeros((cfg.history, patches), jnp.float32),
+        history_valid=jnp.zeros((cfg.history, patches), bool),
+        history_head=i32(),
+        init_depth=jnp.zeros((patches,), jnp.float32),
+        init_valid=jnp.zeros((patches,), bool),
+        aux_mode=jnp.asarray(AUX_FULL, jnp.int32),
+        reinit_count=i32(),
+        restore_count=i32(),
+    )
+
+
+def _select(condition, on_true: CacheState, on_false: CacheState) -> CacheState:
+    return jax.tree.map(lambda a, b: jnp.where(condition, a, b), on_true, on_false)
+
+
+def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
+    """Back to warmup (eq. (4) fired): protection, regions and topology are dropped."""
+    fresh = init(cfg)
+    return state.replace(
+        phase=fresh.phase,
+        warmup_count=fresh.warmup_count,
+        attention_sum=fresh.attention_sum,
+        protected=fresh.protected,
+        attention_protected=fresh.attention_protected,
+        region=fresh.region,
+        region_depth=fresh.region_depth,
+        region_ratio=fresh.region_ratio,
+        region_target=fresh.region_target,
+        region_progress=fresh.region_progress,
+        region_merged=fresh.region_merged,
+        restored=fresh.restored,
+        assignment=fresh.assignment,
+        reinit_count=_bump(state.reinit_count),
+    )
+
+
+def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
+    """Accumulate attention; after the N-th frame build P, the regions and their targets (t0)."""
+    attention, depth, known, edge, _, _, _ = signals
+    attention_sum = state.attention_sum + attention
+    count = state.warmup_count + 1
+    protected, attended = protection_set(
+        attention_sum,
+        edge,
+        known,
+        num_std=cfg.attention_std,
+        edge_threshold=cfg.edge_threshold,
+        enabled=cfg.use_protection,
+    )
+    region, region_depth, region_ratio, region_target = partition(cfg, depth, known, protected)
+    zeros = jnp.zeros((cfg.num_slots,), jnp.int32)
+    initialized = state.replace(
+        phase=jnp.asarray(MERGING, jnp.int32),
+        warmup_count=count,
+        attention_sum=attention_sum,
+        protected=protected,
+        attention_protected=attended,
+        region=region,
+        region_depth=region_depth,
+        region_ratio=region_ratio,
+        region_target=region_target,
+        region_progress=zeros,
+        region_merged=zeros,
+        restored=jnp.zeros((cfg.num_slots,), bool),
+        assignment=jnp.arange(cfg.primary.num_patches, dtype=jnp.int32),
+        init_depth=depth,
+        init_valid=known,
+    )
+    waiting = state.replace(warmup_count=count, attention_sum=attention_sum)
+    return _select(count >= cfg.warmup_frames, initialized, waiting)
+
+
+def _merging_step(cfg, state: CacheState, signals) -> CacheState:
+    """Restore moving regions (eq. (3)), add this frame's merges (eq. (2)), or re-init (eq. (4))."""
+    _, depth, known, _, moving, tokens, carrying = signals
+    slots = cfg.num_slots
+    identity = jnp.arange(cfg.primary.num_patches, dtype=jnp.int32)
+    if cfg.use_restore:
+        restore, _ = regions_to_restore(state.region, moving, slots, cfg.restore_fraction)
+    else:
+        restore = jnp.zeros((slots,), bool)
+    in_restored = (state.region >= 0) & restore[jnp.clip(state.region, 0, slots - 1)]
+    assignment = jnp.where(in_restored, identity, state.assignment)
+    merged = jnp.where(restore, 0, state.region_merged)
+    advance = jnp.minimum(state.region_progress + 1, cfg.merge_window)
+    if not cfg.use_progressive:
+        advance = jnp.full_like(advance, cfg.merge_window)
+    progress = jnp.where(restore, 0, advance).astype(jnp.int32)
+    wanted = scheduled_merges(state.region_target, progress, cfg.merge_window) - merged
+    assignment, made = merge_rounds(tokens, assignment, state.region, wanted, cfg.rounds)
+    stepped = state.replace(
+        region_progress=progress,
+        region_merged=(merged + made).astype(jnp.int32),
+        restored=restore,
+        assignment=assignment,
+        restore_count=_bump(state.restore_count, (restore & ~state.restored).sum()),
+    )
+    if not cfg.use_reinit:
+        return stepped
+    score = reinit_score(
+        depth, known, state.init_depth, state.init_valid, state.attention_protected
+    )
+    fire = (score > cfg.reinit_threshold) & ~carrying
+    return _select(fire, _restart_warmup(cfg, stepped), stepped)
+
+
+def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduced, CacheState]:
+    """One DepthCache step: compress this frame's tokens and advance the state.
+
+    Pure and shape-stable: ``jax.jit(step, static_argnums=0)`` compiles once per config and frame
+    shapes, and works under ``jax.vmap`` (a batch of robots) and ``lax.scan`` (an episode).
+
+    Args:
+      cfg: the static config.
+      state: the carried `CacheState` (from `init` or the previous step).
+      frame: this step's `Frame` (tokens and depth of every view, the previous call's attention and
+        action chunk, and whether the gripper carries an object).
+
+    Returns:
+      ``(reduced, state)``: the fixed-capacity `Reduced` over all views, and the next state.
+
+    Example:
+      >>> cfg = DepthCacheConfig()
+      >>> reduced, state = jax.jit(step, static_argnums=0)(cfg, init(cfg), frame)  # doctest: +SKIP
+    """
+    check_frame(cfg, frame)
+    index = cfg.primary_index
+    view = cfg.primary
+    tokens = frame.tokens[index]
+    raw_depth = frame.depth[index]
+    depth, known = patch_depth(raw_depth, view.grid, cfg.depth_reduce, cfg.min_valid_fraction)
+    edge = jnp.where(known, edge_strength(raw_depth, view.grid, cfg.edge_relative), 0.0)
+    offset = cfg.view_offsets[index]
+    attention = frame.attention[offset : offset + view.num_patches].astype(jnp.float32)
+    # Attention is a non-negative statistic; a corrupted value must not poison the μ + σ threshold.
+    attention = jnp.maximum(jnp.nan_to_num(attention, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+    history, history_valid, head = push_history(
+        state.depth_history, state.history_valid, state.history_head, depth, known
+    )
+    moving = moving_patches(history, history_valid, cfg.static_eps)
+    carrying = jnp.asarray(frame.carrying, bool)
+    state = state.replace(depth_history=history, history_valid=history_valid, history_head=head)
+    signals = (attention, depth, known, edge, moving, tokens, carrying)
+    state = jax.lax.cond(
+        state.phase == WARMUP,
+        lambda s: _warmup_step(cfg, s, signals),
+        lambda s: _merging_step(cfg, s, signals),
+        state,
+    )
+
+    aux_mode = state.aux_mode
+    if cfg.use_auxiliary and cfg.auxiliary_indices:
+        aux_mode = aux_transition(cfg, state.aux_mode, frame.actions)
+    assignments = []
+    for position, (spec, view_tokens) in enumerate(zip(cfg.views, frame.tokens, strict=True)):
+        if position == index:
+            assignments.append(state.assignment)
+        elif cfg.use_auxiliary:
+            assignments.append(aux_reduce(cfg, view_tokens, aux_mode))
+        else:
+            assignments.append(jnp.arange(spec.num_patches, dtype=jnp.int32))
+    reduced = reduce_views(tuple(frame.tokens), tuple(assignments))
+    state = state.replace(aux_mode=aux_mode, frame=_bump(state.frame))
+    return reduced, state
