@@ -1,0 +1,76 @@
+"""A pi0.5-style VLA in Flax that loads openpi checkpoints and runs on compressed image tokens.
+
+Public API (the config is a frozen, hashable dataclass passed as a static argument)::
+
+    config = get_config("tiny")                       # or "pi05" (3.35B; openpi's exact tree)
+    params = init_params(config, jax.random.key(0))   # or load_openpi_params(path, config)
+    tokens = encode_images(config, params, {"base_0_rgb": rgb, ...})    # per camera [B, 256, W]
+    image_tokens, image_mask = concat_cameras(tokens)                   # openpi's fixed layout
+    text_tokens, text_mask = encode_batch(BuiltinTokenizer(), ["pick up the red cube"])
+    actions, attention = sample_actions(
+        config, params, image_tokens, image_mask, None, text_tokens, text_mask, key
+    )
+    save_params("/tmp/ckpt", params)                  # <dir>/params, restorable by openpi
+
+``models`` never imports the compressor; image tokens may come from anywhere (any static count,
+with a mask and explicit position ids).
+"""
+
+from depthcache_jax.models.checkpoint import (
+    CheckpointError,
+    check_params,
+    count_params,
+    load_openpi_params,
+    save_params,
+)
+from depthcache_jax.models.config import GemmaConfig, ModelConfig, SiglipConfig, get_config
+from depthcache_jax.models.normalize import (
+    NormStats,
+    load_norm_stats,
+    normalize,
+    pad_to_dim,
+    unnormalize,
+)
+from depthcache_jax.models.pi05 import (
+    FastVPrune,
+    compute_loss,
+    concat_cameras,
+    encode_images,
+    init_params,
+    prefix_positions,
+    sample_actions,
+)
+from depthcache_jax.models.tokenizer import (
+    BuiltinTokenizer,
+    SentencePieceTokenizer,
+    Tokenizer,
+    encode_batch,
+)
+
+__all__ = [
+    "BuiltinTokenizer",
+    "CheckpointError",
+    "FastVPrune",
+    "GemmaConfig",
+    "ModelConfig",
+    "NormStats",
+    "SentencePieceTokenizer",
+    "SiglipConfig",
+    "Tokenizer",
+    "check_params",
+    "compute_loss",
+    "concat_cameras",
+    "count_params",
+    "encode_batch",
+    "encode_images",
+    "get_config",
+    "init_params",
+    "load_norm_stats",
+    "load_openpi_params",
+    "normalize",
+    "pad_to_dim",
+    "prefix_positions",
+    "sample_actions",
+    "save_params",
+    "unnormalize",
+]
