@@ -99,7 +99,7 @@ def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
 
 def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
     """Accumulate attention; after the N-th frame build P, the regions and their targets (t0)."""
-    attention, depth, known, edge, _, _, _ = signals
+    attention, depth, known, steady, edge, _, _, _ = signals
     attention_sum = state.attention_sum + attention
     count = state.warmup_count + 1
     protected, attended = protection_set(
@@ -127,7 +127,7 @@ def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
         restored=jnp.zeros((cfg.num_slots,), bool),
         assignment=jnp.arange(cfg.primary.num_patches, dtype=jnp.int32),
         init_depth=depth,
-        init_valid=known,
+        init_valid=steady,
     )
     waiting = state.replace(warmup_count=count, attention_sum=attention_sum)
     return _select(count >= cfg.warmup_frames, initialized, waiting)
@@ -135,7 +135,7 @@ def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
 
 def _merging_step(cfg, state: CacheState, signals) -> CacheState:
     """Restore moving regions (eq. (3)), add this frame's merges (eq. (2)), or re-init (eq. (4))."""
-    _, depth, known, _, moving, tokens, carrying = signals
+    _, depth, _, steady, _, moving, tokens, carrying = signals
     slots = cfg.num_slots
     identity = jnp.arange(cfg.primary.num_patches, dtype=jnp.int32)
     if cfg.use_restore:
@@ -161,7 +161,7 @@ def _merging_step(cfg, state: CacheState, signals) -> CacheState:
     if not cfg.use_reinit:
         return stepped
     score = reinit_score(
-        depth, known, state.init_depth, state.init_valid, state.attention_protected
+        depth, steady, state.init_depth, state.init_valid, state.attention_protected
     )
     fire = (score > cfg.reinit_threshold) & ~carrying
     return _select(fire, _restart_warmup(cfg, stepped), stepped)
@@ -191,19 +191,23 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
     view = cfg.primary
     tokens = frame.tokens[index]
     raw_depth = frame.depth[index]
-    depth, known = patch_depth(raw_depth, view.grid, cfg.depth_reduce, cfg.min_valid_fraction)
+    depth, known, fraction = patch_depth(
+        raw_depth, view.grid, cfg.depth_reduce, cfg.min_valid_fraction
+    )
+    # Change detection (history, eq. (3), eq. (4)) trusts only (nearly) hole-free patches.
+    steady = known & (fraction >= cfg.change_valid_fraction)
     edge = jnp.where(known, edge_strength(raw_depth, view.grid, cfg.edge_relative), 0.0)
     offset = cfg.view_offsets[index]
     attention = frame.attention[offset : offset + view.num_patches].astype(jnp.float32)
     # Attention is a non-negative statistic; a corrupted value must not poison the μ + σ threshold.
     attention = jnp.maximum(jnp.nan_to_num(attention, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
     history, history_valid, head = push_history(
-        state.depth_history, state.history_valid, state.history_head, depth, known
+        state.depth_history, state.history_valid, state.history_head, depth, steady
     )
     moving = moving_patches(history, history_valid, cfg.static_eps)
     carrying = jnp.asarray(frame.carrying, bool)
     state = state.replace(depth_history=history, history_valid=history_valid, history_head=head)
-    signals = (attention, depth, known, edge, moving, tokens, carrying)
+    signals = (attention, depth, known, steady, edge, moving, tokens, carrying)
     state = jax.lax.cond(
         state.phase == WARMUP,
         lambda s: _warmup_step(cfg, s, signals),

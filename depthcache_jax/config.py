@@ -123,6 +123,10 @@ class DepthCacheConfig:
       min_valid_fraction: a patch whose valid-pixel fraction is below this has unknown depth and
         goes to its own region at r_min, is never an edge, counts as static and is ignored by
         re-initialization. [gap] 0.25.
+      change_valid_fraction: share of valid pixels a patch needs for *change detection* (the depth
+        history, eq. (3), and the re-initialization reference, eq. (4)). [gap] 1.0: a hole that
+        comes and goes shifts the median of a sloped patch by itself, so only hole-free patches
+        may signal motion; a patch with holes counts as static and is ignored by eq. (4).
       kmeans_iters: Lloyd iterations of the deterministic 1-D K-Means (quantile init). [gap] 10.
       static_eps [ε]: a patch is static if its depth range over the history is below this (metres).
         [gap] 0.01.
@@ -158,6 +162,7 @@ class DepthCacheConfig:
     edge_relative: bool = True
     depth_reduce: Literal["median", "mean"] = "median"
     min_valid_fraction: float = 0.25
+    change_valid_fraction: float = 1.0
     kmeans_iters: int = 10
     static_eps: float = 0.01
     history_len: int | None = None
@@ -191,7 +196,15 @@ class DepthCacheConfig:
         for name in ("warmup_frames", "num_regions", "merge_window", "kmeans_iters"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DepthCacheConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("r_min", "r_max", "uniform_ratio", "aux_merge_ratio", "restore_fraction"):
+        for name in (
+            "r_min",
+            "r_max",
+            "uniform_ratio",
+            "aux_merge_ratio",
+            "restore_fraction",
+            "min_valid_fraction",
+            "change_valid_fraction",
+        ):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"DepthCacheConfig.{name} must be in [0, 1], got {value}")

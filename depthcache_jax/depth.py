@@ -35,7 +35,7 @@ def patch_depth(
     grid: tuple[int, int],
     reduce: str = "median",
     min_valid_fraction: float = 0.25,
-) -> tuple[Float[Array, " P"], Bool[Array, " P"]]:
+) -> tuple[Float[Array, " P"], Bool[Array, " P"], Float[Array, " P"]]:
     """Pools a metric depth map to the patch grid.
 
     Args:
@@ -46,7 +46,8 @@ def patch_depth(
       min_valid_fraction: a patch needs at least this share of valid pixels to have a known depth.
 
     Returns:
-      ``(depth [P], valid [P])``: patch depth (0 where unknown) and whether it is known.
+      ``(depth [P], known [P], fraction [P])``: patch depth (0 where unknown), whether it is known,
+      and the share of valid pixels (change detection asks for more than ``known`` does).
     """
     depth = depth.astype(jnp.float32)
     pixels = to_patches(depth, grid)
@@ -65,7 +66,8 @@ def patch_depth(
     else:
         raise ValueError(f"reduce: expected 'median' or 'mean', got {reduce!r}")
     known = count >= max(1, int(min_valid_fraction * pixels.shape[1] + 0.999999))
-    return jnp.where(known, value, 0.0), known
+    fraction = count.astype(jnp.float32) / pixels.shape[1]
+    return jnp.where(known, value, 0.0), known, fraction
 
 
 def edge_strength(

@@ -216,7 +216,7 @@ def check_frame(cfg: DepthCacheConfig, frame: Frame, action_dim: int | None = No
 def check_state(expected: Any, state: Any, name: str = "state") -> None:
     """Checks that ``state`` has the tree structure, shapes and dtypes of ``expected``.
 
-    ``expected`` is typically ``jax.eval_shape(init, cfg)``. Errors name the key path.
+    ``expected`` is typically ``jax.eval_shape(functools.partial(init, cfg))``. Errors name the key path.
     """
     expected_leaves, expected_tree = jax.tree_util.tree_flatten_with_path(expected)
     leaves, tree = jax.tree_util.tree_flatten_with_path(state)

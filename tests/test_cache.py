@@ -1,0 +1,419 @@
+"""cache.init/step: the state transitions of Sec. III as properties, on a small layout.
+
+Layout (tests/core_helpers.py): primary 4x4 patches with 16x16 depth, a 4x4 wrist view without
+depth, tokens of width 8. N = 5 warmup frames, W = 5, K = 3.
+"""
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from core_helpers import (
+    attention_on,
+    grasp_chunk,
+    make_frame,
+    scene_depth,
+    small_config,
+    transit_chunk,
+)
+from hypothesis import given
+from hypothesis import strategies as st
+
+import depthcache_jax as dc
+from depthcache_jax.types import AUX_FULL, AUX_MERGE, MERGING, PROTECTED, WARMUP
+
+CFG = small_config()
+P = CFG.primary.num_patches
+
+
+@functools.cache
+def jitted(cfg):
+    return jax.jit(functools.partial(dc.step, cfg))
+
+
+def run(cfg, frames, state=None):
+    """Steps through ``frames``; returns the list of (reduced, state) after each."""
+    state = dc.init(cfg) if state is None else state
+    out = []
+    for frame in frames:
+        reduced, state = jitted(cfg)(state, frame)
+        out.append((reduced, state))
+    return out
+
+
+def primary_count(reduced, cfg=CFG):
+    start = cfg.view_offsets[cfg.primary_index]
+    return int(np.asarray(reduced.mask)[start : start + cfg.primary.num_patches].sum())
+
+
+def check_invariants(cfg, frame, reduced, state):
+    """Invariants that hold after every step."""
+    mask = np.asarray(reduced.mask)
+    sizes = np.asarray(reduced.sizes)
+    assignment = np.asarray(reduced.assignment)
+    tokens = np.asarray(reduced.tokens)
+    assert np.isfinite(tokens).all()
+    assert int(reduced.num_tokens) == mask.sum()
+    patch_tokens = np.concatenate([np.asarray(t) for t in frame.tokens])
+    for view, start in zip(cfg.views, cfg.view_offsets, strict=True):
+        stop = start + view.num_patches
+        assert sizes[start:stop][mask[start:stop]].sum() == view.num_patches
+        assert ((assignment[start:stop] >= start) & (assignment[start:stop] < stop)).all()
+    assert mask[assignment].all(), "every patch belongs to a valid output token"
+    for slot in np.flatnonzero(mask):
+        members = np.flatnonzero(assignment == slot)
+        assert len(members) == sizes[slot]
+        np.testing.assert_allclose(tokens[slot], patch_tokens[members].mean(0), atol=1e-5)
+    start = cfg.view_offsets[cfg.primary_index]
+    for patch in np.flatnonzero(np.asarray(state.protected)):
+        assert sizes[start + patch] == 1 and assignment[start + patch] == start + patch
+
+
+def static_episode(cfg, steps, seed=0, attention=None, actions=None, depth=None):
+    rng = np.random.default_rng(seed)
+    attention = attention_on(cfg, [9]) if attention is None else attention
+    return [
+        make_frame(cfg, rng, depth=depth, attention=attention, actions=actions)
+        for _ in range(steps)
+    ]
+
+
+def test_init_shapes_and_warmup_passthrough():
+    state = dc.init(CFG)
+    assert state.assignment.shape == (P,)
+    assert state.depth_history.shape == (CFG.history, P)
+    results = run(CFG, static_episode(CFG, CFG.warmup_frames))
+    for t, (reduced, state) in enumerate(results):
+        assert int(reduced.num_tokens) == CFG.num_tokens, "warmup passes every token"
+        assert int(state.phase) == (MERGING if t == CFG.warmup_frames - 1 else WARMUP)
+
+
+def test_token_count_follows_eq2_through_the_window():
+    frames = static_episode(CFG, CFG.warmup_frames + CFG.merge_window + 3)
+    results = run(CFG, frames)
+    init_state = results[CFG.warmup_frames - 1][1]
+    target = np.asarray(init_state.region_target)
+    assert target.sum() > 0
+    for t in range(CFG.merge_window + 3):
+        reduced, state = results[CFG.warmup_frames + t]
+        progress = min(t + 1, CFG.merge_window)
+        expected = P - ((progress * target) // CFG.merge_window).sum()
+        assert primary_count(reduced) == expected, f"frame t0+{t + 1}"
+        np.testing.assert_array_equal(state.region_merged, (progress * target) // CFG.merge_window)
+
+
+def test_protected_patches_are_attention_and_edges():
+    depth = scene_depth()
+    frames = static_episode(
+        CFG, CFG.warmup_frames, attention=attention_on(CFG, [0, 1]), depth=depth
+    )
+    state = run(CFG, frames)[-1][1]
+    protected = np.asarray(state.protected)
+    assert protected[[0, 1]].all(), "P_att"
+    # The 0.5 m box (pixel rows 8-11, cols 0-3) is patch (2, 0); its outline is a depth edge.
+    edge_patches = {4 * 2 + 0, 4 * 3 + 0, 4 * 2 + 1, 4 * 1 + 0}
+    assert protected[list(edge_patches & {8})].all(), "P_edge"
+    assert (np.asarray(state.region)[protected] == PROTECTED).all()
+    assert (np.asarray(state.region)[~protected] >= 0).all()
+
+
+@st.composite
+def episodes(draw):
+    """Random scenes: arm sweeps, target moves, holes, carrying, wrist chunks, random attention."""
+    seed = draw(st.integers(0, 2**31 - 1))
+    steps = 16
+    rng = np.random.default_rng(seed)
+    sweep_start = draw(st.integers(5, 12))
+    target_move = draw(st.integers(5, 15))
+    hole_rate = draw(st.sampled_from([0.0, 0.05, 0.3]))
+    carrying_from = draw(st.integers(0, 16))
+    frames = []
+    attention = rng.uniform(size=CFG.num_tokens).astype(np.float32)
+    for t in range(steps):
+        depth = scene_depth(box_at=4 if t >= target_move else 0)
+        if sweep_start <= t < sweep_start + 3:
+            depth[:, 4 * (t - sweep_start) : 4 * (t - sweep_start) + 4] = 0.4  # arm column
+        holes = rng.uniform(size=depth.shape) < hole_rate
+        depth = np.where(holes, rng.choice([0.0, np.nan, -1.0, np.inf]), depth).astype(np.float32)
+        chunk = transit_chunk(CFG) if rng.uniform() < 0.5 else grasp_chunk(CFG)
+        frames.append(make_frame(CFG, rng, depth, attention, chunk, carrying=t >= carrying_from))
+    return frames
+
+
+@given(episodes())
+def test_state_transition_invariants(frames):
+    state = dc.init(CFG)
+    previous = None
+    for frame in frames:
+        reduced, new_state = jitted(CFG)(state, frame)
+        check_invariants(CFG, frame, reduced, new_state)
+        count = primary_count(reduced)
+        if previous is not None and count > previous:
+            rose = (int(new_state.restore_count) > int(state.restore_count)) or (
+                int(new_state.reinit_count) > int(state.reinit_count)
+            )
+            assert rose, "the token count only rises on restore or re-initialization"
+        if bool(frame.carrying):
+            assert int(new_state.reinit_count) == int(state.reinit_count)
+        previous, state = count, new_state
+
+
+def _converged(cfg, attention=None):
+    frames = static_episode(cfg, cfg.warmup_frames + cfg.merge_window, attention=attention)
+    return run(cfg, frames)[-1][1]
+
+
+def _move_patches(patches, amount):
+    depth = scene_depth()
+    blocks = depth.reshape(4, 4, 4, 4)
+    for patch in patches:
+        blocks[patch // 4, :, patch % 4, :] += amount
+    return blocks.reshape(16, 16)
+
+
+@pytest.mark.parametrize("extra", [0, 1])
+def test_restore_fires_exactly_above_gamma(extra):
+    base = small_config(reinit_threshold=1e9)  # isolate eq. (3)
+    state = _converged(base)
+    region = np.asarray(state.region)
+    k = int(np.bincount(region[region >= 0]).argmax())
+    members = np.flatnonzero(region == k)
+    # γ is set to exactly m/|R_k|: moving m patches sits on the boundary (no restore, "exceeds"
+    # is strict), m + 1 exceeds it.
+    boundary = max(1, len(members) // 3)
+    cfg = base.replace(restore_fraction=boundary / len(members))
+    count = boundary + extra
+    depth = _move_patches(members[:count], 0.05)
+    frame = make_frame(cfg, np.random.default_rng(1), depth, attention_on(cfg, [9]))
+    reduced, after = jitted(cfg)(state, frame)
+    fires = extra == 1
+    assert bool(after.restored[k]) == fires
+    if fires:
+        assert (np.asarray(after.assignment)[members] == members).all(), "region at full resolution"
+        assert int(after.region_merged[k]) == 0 and int(after.region_progress[k]) == 0
+    else:
+        assert int(after.region_merged[k]) == int(state.region_merged[k])
+
+
+def test_restored_region_restarts_once_static_again():
+    cfg = small_config(reinit_threshold=1e9)
+    state = _converged(cfg)
+    region = np.asarray(state.region)
+    k = int(np.bincount(region[region >= 0]).argmax())
+    members = np.flatnonzero(region == k)
+    rng = np.random.default_rng(2)
+    moved = _move_patches(members, 0.05)
+    reduced, state = jitted(cfg)(state, make_frame(cfg, rng, moved, attention_on(cfg, [9])))
+    assert bool(state.restored[k])
+    counts = []
+    for _ in range(cfg.history + cfg.merge_window + 1):
+        frame = make_frame(cfg, rng, moved, attention_on(cfg, [9]))
+        reduced, state = jitted(cfg)(state, frame)
+        counts.append(int(state.region_merged[k]))
+    assert not bool(state.restored[k])
+    assert counts[-1] == int(state.region_target[k]), "merging restarted and converged again"
+    assert counts[: cfg.history - 1] == [0] * (cfg.history - 1), "held while the history moves"
+
+
+@pytest.mark.parametrize("carrying", [False, True])
+def test_reinit_when_target_moves_unless_carrying(carrying):
+    attended = [8, 9]
+    state = _converged(CFG, attention_on(CFG, attended))
+    assert np.asarray(state.attention_protected)[attended].all()
+    depth = _move_patches(attended, 0.10)
+    frame = make_frame(CFG, np.random.default_rng(3), depth, attention_on(CFG, attended))
+    frame = frame.replace(carrying=jnp.asarray(carrying))
+    reduced, after = jitted(CFG)(state, frame)
+    if carrying:
+        assert int(after.phase) == MERGING and int(after.reinit_count) == 0
+    else:
+        assert int(after.phase) == WARMUP and int(after.reinit_count) == 1
+        assert primary_count(reduced) == P, "back to full resolution"
+        assert not np.asarray(after.protected).any()
+
+
+def test_wrist_view_follows_the_action_chunk():
+    rng = np.random.default_rng(4)
+    start = CFG.view_offsets[1]
+    wrist = lambda reduced: int(np.asarray(reduced.mask)[start:].sum())
+    state = dc.init(CFG)
+    reduced, state = jitted(CFG)(state, make_frame(CFG, rng, actions=transit_chunk(CFG)))
+    assert int(state.aux_mode) == AUX_MERGE
+    assert wrist(reduced) == 16 - int(CFG.aux_merge_ratio * 16)
+    reduced, state = jitted(CFG)(state, make_frame(CFG, rng, actions=grasp_chunk(CFG)))
+    assert int(state.aux_mode) == AUX_FULL and wrist(reduced) == 16
+
+
+def test_vmap_equals_loop():
+    batch = 3
+    frames = [static_episode(CFG, 8, seed=s) for s in range(batch)]
+    step = jax.jit(jax.vmap(functools.partial(dc.step, CFG)))
+    states = jax.tree.map(lambda *x: jnp.stack(x), *[dc.init(CFG)] * batch)
+    looped = [run(CFG, frames[b]) for b in range(batch)]
+    for t in range(8):
+        stacked = jax.tree.map(lambda *x: jnp.stack(x), *[frames[b][t] for b in range(batch)])
+        reduced, states = step(states, stacked)
+        for b in range(batch):
+            want_reduced, want_state = looped[b][t]
+            chex.assert_trees_all_close(jax.tree.map(lambda x, b=b: x[b], reduced), want_reduced)
+            chex.assert_trees_all_close(jax.tree.map(lambda x, b=b: x[b], states), want_state)
+
+
+def test_scan_equals_loop():
+    frames = static_episode(CFG, 12, seed=5)
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *frames)
+
+    def body(state, frame):
+        reduced, state = dc.step(CFG, state, frame)
+        return state, reduced
+
+    final, outputs = jax.jit(lambda s, f: jax.lax.scan(body, s, f))(dc.init(CFG), stacked)
+    looped = run(CFG, frames)
+    for t, (reduced, _) in enumerate(looped):
+        chex.assert_trees_all_close(jax.tree.map(lambda x, t=t: x[t], outputs), reduced)
+    chex.assert_trees_all_close(final, looped[-1][1])
+
+
+def test_compiles_once_over_20_steps():
+    cfg = small_config(warmup_frames=2)  # a fresh config, so this jit cache is ours
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def traced_step(state, frame):
+        return dc.step(cfg, state, frame)
+
+    rng = np.random.default_rng(6)
+    state = dc.init(cfg)
+    for t in range(20):
+        depth = _move_patches([t % 16], 0.05 * (t % 2))
+        chunk = transit_chunk(cfg) if t % 3 else grasp_chunk(cfg)
+        _, state = traced_step(
+            state, make_frame(cfg, rng, depth, attention_on(cfg, [t % 16]), chunk)
+        )
+    assert int(state.frame) == 20
+
+
+def test_step_keeps_state_structure_and_dtypes():
+    expected = jax.eval_shape(functools.partial(dc.init, CFG))
+    _, state = jitted(CFG)(dc.init(CFG), static_episode(CFG, 1)[0])
+    dc.types.check_state(expected, state)
+
+
+# ---- ablation switches: each removes exactly its mechanism ---------------------------------------
+
+
+def test_no_partition_uses_one_region():
+    cfg = dc.ablation("no_partition", CFG)
+    state = _converged(cfg)
+    region = np.asarray(state.region)
+    assert set(region[region >= 0].tolist()) == {0}
+    assert int(state.region_merged[0]) == int(cfg.uniform_ratio * (region >= 0).sum() + 1e-4)
+
+
+def test_no_protection_merges_attended_and_edge_patches():
+    cfg = dc.ablation("no_protection", CFG)
+    state = _converged(cfg, attention_on(cfg, [0, 1]))
+    assert not np.asarray(state.protected).any()
+    assert np.asarray(state.attention_protected)[[0, 1]].all(), "P_att still drives eq. (4)"
+    assert (np.asarray(state.region) >= 0).all()
+
+
+def test_no_progressive_merges_in_one_shot():
+    cfg = dc.ablation("no_progressive", CFG)
+    results = run(cfg, static_episode(cfg, cfg.warmup_frames + 1))
+    state = results[-1][1]
+    np.testing.assert_array_equal(state.region_merged, state.region_target)
+
+
+def test_no_reinit_ignores_target_motion():
+    cfg = dc.ablation("no_reinit", CFG)
+    state = _converged(cfg, attention_on(cfg, [8, 9]))
+    frame = make_frame(
+        cfg, np.random.default_rng(7), _move_patches([8, 9], 0.1), attention_on(cfg, [8, 9])
+    )
+    _, after = jitted(cfg)(state, frame)
+    assert int(after.phase) == MERGING and int(after.reinit_count) == 0
+
+
+def test_no_restore_keeps_moving_regions_merged():
+    cfg = small_config(use_restore=False, reinit_threshold=1e9)
+    state = _converged(cfg)
+    moved = _move_patches(range(16), 0.05)
+    _, after = jitted(cfg)(state, make_frame(cfg, np.random.default_rng(8), moved))
+    assert not np.asarray(after.restored).any()
+    np.testing.assert_array_equal(after.region_merged, state.region_merged)
+
+
+def test_no_aux_passes_the_wrist_view():
+    cfg = dc.ablation("no_aux", CFG)
+    frame = make_frame(cfg, np.random.default_rng(9), actions=transit_chunk(cfg))
+    reduced, state = jitted(cfg)(dc.init(cfg), frame)
+    assert int(state.aux_mode) == AUX_FULL
+    assert int(np.asarray(reduced.mask)[cfg.view_offsets[1] :].sum()) == 16
+
+
+# ---- bad input --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, np.nan, np.inf])
+def test_sensor_holes_never_poison_the_state(bad):
+    """Holes appearing and vanishing in a static scene: finite tokens, no restore, no re-init."""
+    rng = np.random.default_rng(10)
+    state = dc.init(CFG)
+    for t in range(CFG.warmup_frames + CFG.merge_window + 6):
+        depth = scene_depth()
+        holes = rng.uniform(size=depth.shape) < (0.3 if t % 2 else 0.0)
+        depth = np.where(holes, bad, depth).astype(np.float32)
+        frame = make_frame(CFG, rng, depth, attention_on(CFG, [9, 10]))
+        reduced, state = jitted(CFG)(state, frame)
+        assert np.isfinite(np.asarray(reduced.tokens)).all()
+        check_invariants(CFG, frame, reduced, state)
+    assert int(state.restore_count) == 0 and int(state.reinit_count) == 0
+    assert int(state.phase) == MERGING
+
+
+def test_all_invalid_and_constant_depth_are_defined():
+    for depth in (np.zeros((16, 16), np.float32), np.full((16, 16), 1.5, np.float32)):
+        state = dc.init(CFG)
+        for frame in static_episode(CFG, CFG.warmup_frames + 3, depth=depth):
+            reduced, state = jitted(CFG)(state, frame)
+            assert np.isfinite(np.asarray(reduced.tokens)).all()
+            assert np.isfinite(np.asarray(state.region_ratio)).all()
+        assert int(state.restore_count) == 0 and int(state.reinit_count) == 0
+
+
+def _with(frame, **changes):
+    return frame.replace(**changes)
+
+
+@pytest.mark.parametrize(
+    ("change", "field", "expected", "actual"),
+    [
+        (
+            lambda f: _with(f, tokens=(f.tokens[0][:15], f.tokens[1])),
+            "frame.tokens[0]",
+            "(16, 8)",
+            "(15, 8)",
+        ),
+        (lambda f: _with(f, depth=(f.depth[0][:8], None)), "frame.depth[0]", "(16, 16)", "(8, 16)"),
+        (lambda f: _with(f, attention=f.attention[:5]), "frame.attention", "(32,)", "(5,)"),
+        (lambda f: _with(f, actions=f.actions[:, :3]), "frame.actions", "(H_a, >=7)", "(4, 3)"),
+        (lambda f: _with(f, carrying=jnp.zeros(3, bool)), "frame.carrying", "()", "(3,)"),
+        (lambda f: _with(f, carrying=jnp.asarray(1)), "frame.carrying", "bool", "int32"),
+        (
+            lambda f: _with(f, tokens=(f.tokens[0].astype(jnp.int32), f.tokens[1])),
+            "frame.tokens[0]",
+            "float",
+            "int32",
+        ),
+    ],
+)
+def test_bad_shapes_fail_at_trace_time_naming_the_field(change, field, expected, actual):
+    frame = change(static_episode(CFG, 1)[0])
+    with pytest.raises(ValueError) as error:
+        jax.eval_shape(functools.partial(dc.step, CFG), dc.init(CFG), frame)
+    message = str(error.value)
+    assert field in message and expected in message and actual in message, message

@@ -1,0 +1,84 @@
+"""depth.py against a NumPy reference: patch median/mean over valid pixels, edges, holes."""
+
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from depthcache_jax.depth import edge_strength, patch_depth, valid_pixels
+
+GRID = (4, 4)
+
+
+def _blocks(depth):
+    return depth.reshape(4, 4, 4, 4).transpose(0, 2, 1, 3).reshape(16, 16)
+
+
+def _reference_patch_depth(depth, reduce, min_fraction):
+    blocks = _blocks(depth)
+    ok = np.isfinite(blocks) & (blocks > 1e-6)
+    out, known = np.zeros(16, np.float32), np.zeros(16, bool)
+    for p in range(16):
+        values = blocks[p][ok[p]]
+        known[p] = len(values) >= max(1, int(np.ceil(min_fraction * 16 - 1e-6)))
+        if known[p]:
+            out[p] = np.median(values) if reduce == "median" else values.mean()
+    return out, known
+
+
+@st.composite
+def depth_maps(draw):
+    seed = draw(st.integers(0, 2**31 - 1))
+    hole_rate = draw(st.sampled_from([0.0, 0.3, 0.9]))
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.3, 4.0, size=(16, 16)).astype(np.float32)
+    holes = rng.uniform(size=depth.shape) < hole_rate
+    bad = rng.choice(np.array([0.0, -1.0, np.nan, np.inf], np.float32), size=depth.shape)
+    return np.where(holes, bad, depth).astype(np.float32)
+
+
+@given(depth_maps(), st.sampled_from(["median", "mean"]))
+def test_patch_depth_matches_reference(depth, reduce):
+    got, known, fraction = patch_depth(jnp.asarray(depth), GRID, reduce, 0.25)
+    want, want_known = _reference_patch_depth(depth, reduce, 0.25)
+    np.testing.assert_array_equal(np.asarray(known), want_known)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6)
+    assert np.isfinite(np.asarray(got)).all()
+    ok = np.isfinite(depth) & (depth > 1e-6)
+    np.testing.assert_allclose(np.asarray(fraction), _blocks(ok).mean(axis=1), rtol=1e-6)
+
+
+def test_invalid_pixels():
+    depth = jnp.asarray([0.0, -0.5, jnp.nan, jnp.inf, 1.0])
+    np.testing.assert_array_equal(np.asarray(valid_pixels(depth)), [0, 0, 0, 0, 1])
+
+
+def _reference_edges(depth, relative):
+    ok = np.isfinite(depth) & (depth > 1e-6)
+    per_pixel = np.zeros_like(depth)
+    for dy, dx in ((0, 1), (1, 0)):
+        for y in range(16 - dy):
+            for x in range(16 - dx):
+                a, b = depth[y, x], depth[y + dy, x + dx]
+                if ok[y, x] and ok[y + dy, x + dx]:
+                    jump = abs(a - b) / (min(a, b) if relative else 1.0)
+                    per_pixel[y, x] = max(per_pixel[y, x], jump)
+                    per_pixel[y + dy, x + dx] = max(per_pixel[y + dy, x + dx], jump)
+    return _blocks(per_pixel).max(axis=1)
+
+
+@given(depth_maps(), st.booleans())
+def test_edge_strength_matches_reference(depth, relative):
+    got = np.asarray(edge_strength(jnp.asarray(depth), GRID, relative))
+    np.testing.assert_allclose(got, _reference_edges(depth, relative), rtol=1e-5, atol=1e-6)
+
+
+def test_step_edge_marks_both_sides_and_holes_are_not_edges():
+    depth = np.ones((16, 16), np.float32)
+    depth[:, 8:] = 2.0  # a vertical edge on the border between patch columns 1 and 2
+    edges = np.asarray(edge_strength(jnp.asarray(depth), GRID, True)).reshape(4, 4)
+    assert (edges[:, 1] == 1.0).all() and (edges[:, 2] == 1.0).all()
+    assert (edges[:, [0, 3]] == 0).all()
+    holes = np.ones((16, 16), np.float32)
+    holes[4:8, 4:8] = 0.0
+    assert np.asarray(edge_strength(jnp.asarray(holes), GRID, True)).max() == 0.0

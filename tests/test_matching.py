@@ -1,0 +1,89 @@
+"""matching.py: region-restricted bipartite soft matching vs a NumPy ToMe reference."""
+
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from depthcache_jax.matching import bipartite_round, group_tokens, merge_rounds, reduce_views
+
+
+def _reference_round(group, is_token, region, num_merges):
+    """ToMe's bipartite soft matching, per region, written plainly."""
+    num = len(group)
+    destination = np.arange(num)
+    merged = np.zeros(len(num_merges), int)
+    unit = group / np.maximum(np.linalg.norm(group, axis=1, keepdims=True), 1e-6)
+    for k in range(len(num_merges)):
+        members = [i for i in range(num) if is_token[i] and region[i] == k]
+        sources, dests = members[0::2], members[1::2]
+        if not dests:
+            continue
+        edges = []
+        for s in sources:
+            scores = [unit[s] @ unit[d] for d in dests]
+            edges.append((max(scores), s, dests[int(np.argmax(scores))]))
+        edges.sort(key=lambda e: -e[0])
+        for _, s, d in edges[: max(num_merges[k], 0)]:
+            destination[s] = d
+            merged[k] += 1
+    return destination, merged
+
+
+@given(st.integers(0, 2**31 - 1), st.integers(0, 12))
+def test_round_matches_reference(seed, wanted):
+    rng = np.random.default_rng(seed)
+    num = 24
+    group = rng.normal(size=(num, 6)).astype(np.float32)
+    is_token = rng.uniform(size=num) < 0.8
+    region = rng.integers(-1, 3, size=num)
+    num_merges = np.array([wanted, wanted // 2, 3])
+    got_dest, got_merged = bipartite_round(
+        jnp.asarray(group), jnp.asarray(is_token), jnp.asarray(region), jnp.asarray(num_merges)
+    )
+    want_dest, want_merged = _reference_round(group, is_token, region, num_merges)
+    np.testing.assert_array_equal(np.asarray(got_merged), want_merged)
+    np.testing.assert_array_equal(np.asarray(got_dest), want_dest)
+
+
+def test_merges_stay_inside_regions_and_excluded_never_merge():
+    rng = np.random.default_rng(0)
+    tokens = jnp.asarray(rng.normal(size=(32, 4)).astype(np.float32))
+    region = jnp.asarray(np.r_[np.full(4, -1), np.repeat([0, 1], 14)])
+    assignment, merged = merge_rounds(
+        tokens, jnp.arange(32), region, jnp.asarray([10, 10]), rounds=2
+    )
+    assignment = np.asarray(assignment)
+    assert np.asarray(merged).tolist() == [10, 10]
+    np.testing.assert_array_equal(assignment[:4], np.arange(4))
+    assert not np.isin(np.arange(4), assignment[4:]).any(), "nothing merges into excluded"
+    region_np = np.asarray(region)
+    assert (region_np[assignment] == region_np).all(), "every patch stays in its region"
+    assert (assignment[assignment] == assignment).all(), "representatives map to themselves"
+
+
+def test_one_round_removes_at_most_half():
+    tokens = jnp.asarray(np.random.default_rng(1).normal(size=(10, 4)).astype(np.float32))
+    _, merged = merge_rounds(tokens, jnp.arange(10), jnp.zeros(10, int), jnp.asarray([9]), 1)
+    assert int(merged[0]) == 5
+    _, merged = merge_rounds(tokens, jnp.arange(10), jnp.zeros(10, int), jnp.asarray([9]), 3)
+    assert int(merged[0]) == 5 + 3 + 1, "ceil(n/2) sources per round: 10 -> 5 -> 2 -> 1"
+
+
+def test_group_tokens_are_size_weighted_means():
+    tokens = jnp.asarray(np.arange(12, dtype=np.float32).reshape(6, 2))
+    assignment = jnp.asarray([1, 1, 2, 3, 3, 3])
+    means, sizes = group_tokens(tokens, assignment)
+    assert np.asarray(sizes).tolist() == [0, 2, 1, 3, 0, 0]
+    np.testing.assert_allclose(np.asarray(means)[1], np.asarray(tokens)[:2].mean(0))
+    np.testing.assert_allclose(np.asarray(means)[3], np.asarray(tokens)[3:].mean(0))
+
+
+def test_reduce_views_offsets_and_dtype():
+    first = jnp.ones((4, 3), jnp.bfloat16)
+    second = jnp.full((2, 3), 2.0, jnp.bfloat16)
+    reduced = reduce_views((first, second), (jnp.asarray([1, 1, 2, 3]), jnp.asarray([0, 0])))
+    assert reduced.tokens.dtype == jnp.bfloat16
+    assert np.asarray(reduced.mask).tolist() == [False, True, True, True, True, False]
+    assert np.asarray(reduced.assignment).tolist() == [1, 1, 2, 3, 4, 4]
+    assert int(reduced.num_tokens) == 4
