@@ -1,0 +1,104 @@
+"""FastV (Chen et al., ECCV 2024): prune image tokens *inside* the language model, once, at layer K.
+
+FastV runs the first K layers (K = 2) on every token, ranks the image tokens by the attention they
+receive at layer K, keeps the top ``(1 − R)·N`` and drops the rest from the sequence for all later
+layers; kept tokens keep their original RoPE positions. It cannot act before the LLM, so as a
+compressor it is of kind ``"model"``:
+
+  * `step` passes every token through (the identity `Reduced`, all N valid);
+  * the config carries the static prune settings, `FastVConfig.prune_layer` (K) and
+    `FastVConfig.keep_for` (how many image tokens survive), which the rollout hands to the model's
+    prune hook; `keep_mask` is the reference selection rule (exact top-k by received attention).
+
+Retention ρ = 1 − R counts over all image tokens of the model call together (FastV ranks them
+jointly, not per camera): ``keep_for(N) = ⌈ρ·N⌉`` (see `common.kept_count`); pi0.5 at ρ = 0.6
+keeps 308 of 512. The score: the paper averages the attention over all queries, the public code
+uses the last query only; ``score`` names which one the model should use (default the paper's).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from depthcache_jax.compressors.common import (
+    CounterState,
+    bump,
+    check_retention,
+    check_views,
+    check_views_frame,
+    identity_assignment,
+    init_counter,
+    kept_count,
+)
+from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.matching import reduce_views
+from depthcache_jax.types import Frame, Reduced
+
+
+@dataclasses.dataclass(frozen=True)
+class FastVConfig:
+    """Static config of FastV.
+
+    Attributes:
+      views: camera views in model order (default pi0.5's base + wrist).
+      retention [ρ = 1 − R]: share of the image tokens kept after layer K (default 0.6; FastV's own
+        default R = 50% is ``retention=0.5``).
+      prune_layer [K]: the LLM layer whose attention ranks the image tokens; layers ``>= K`` run on
+        the kept tokens only. FastV's default K = 2.
+      score: ``"mean_query"`` (the paper: received attention averaged over all queries and heads) or
+        ``"last_query"`` (the public code: the last query's attention).
+    """
+
+    views: tuple[ViewSpec, ...] = dataclasses.field(default_factory=pi05_views)
+    retention: float = 0.6
+    prune_layer: int = 2
+    score: Literal["mean_query", "last_query"] = "mean_query"
+
+    def __post_init__(self):
+        check_views("FastVConfig", self.views)
+        check_retention("FastVConfig", self.retention)
+        if self.prune_layer < 1:
+            raise ValueError(f"FastVConfig.prune_layer must be >= 1, got {self.prune_layer}")
+        if self.score not in ("mean_query", "last_query"):
+            raise ValueError(f"FastVConfig.score: 'mean_query' or 'last_query', got {self.score!r}")
+
+    @property
+    def num_image_tokens(self) -> int:
+        return sum(v.num_patches for v in self.views)
+
+    def keep_for(self, num_image_tokens: int) -> int:
+        """Image tokens kept after layer K out of ``num_image_tokens``: ``⌈ρ·N⌉``."""
+        return kept_count(num_image_tokens, self.retention)
+
+    @property
+    def keep(self) -> int:
+        """`keep_for` of this layout's N (308 for pi0.5 at ρ = 0.6)."""
+        return self.keep_for(self.num_image_tokens)
+
+
+def keep_mask(scores: Float[Array, " N"], keep: int) -> Bool[Array, " N"]:
+    """FastV's selection: the ``keep`` image tokens with the highest received attention.
+
+    Ties break towards the lower index (`jax.lax.top_k`). Non-finite scores rank last.
+    """
+    scores = jnp.nan_to_num(scores.astype(jnp.float32), nan=-jnp.inf, posinf=-jnp.inf)
+    _, index = jax.lax.top_k(scores, keep)
+    return jnp.zeros(scores.shape, bool).at[index].set(True)
+
+
+def init(config: FastVConfig) -> CounterState:
+    del config
+    return init_counter()
+
+
+def step(config: FastVConfig, state: CounterState, frame: Frame) -> tuple[Reduced, CounterState]:
+    """The identity before the LLM; the pruning is the model's, driven by `prune_layer`/`keep`."""
+    check_views_frame(config.views, frame)
+    assignments = tuple(identity_assignment(v) for v in config.views)
+    reduced = reduce_views(tuple(frame.tokens), assignments)
+    return reduced, CounterState(frame=bump(state.frame))

@@ -1,0 +1,45 @@
+"""The identity compressor: every patch token passes unchanged (the uncompressed reference, ρ = 1)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from depthcache_jax.compressors.common import (
+    CounterState,
+    bump,
+    check_views,
+    check_views_frame,
+    identity_assignment,
+    init_counter,
+)
+from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.matching import reduce_views
+from depthcache_jax.types import Frame, Reduced
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentityConfig:
+    """Static config of the identity compressor.
+
+    Attributes:
+      views: camera views in model order (default pi0.5's base + wrist, 16x16x2048 each).
+    """
+
+    views: tuple[ViewSpec, ...] = dataclasses.field(default_factory=pi05_views)
+
+    def __post_init__(self):
+        check_views("IdentityConfig", self.views)
+
+
+def init(config: IdentityConfig) -> CounterState:
+    """A frame counter (the only state)."""
+    del config
+    return init_counter()
+
+
+def step(config: IdentityConfig, state: CounterState, frame: Frame) -> tuple[Reduced, CounterState]:
+    """All N tokens valid, each of size 1, equal to the input token."""
+    check_views_frame(config.views, frame)
+    assignments = tuple(identity_assignment(v) for v in config.views)
+    reduced = reduce_views(tuple(frame.tokens), assignments)
+    return reduced, CounterState(frame=bump(state.frame))

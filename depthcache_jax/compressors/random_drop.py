@@ -1,0 +1,84 @@
+"""Random drop: each frame keeps a uniformly random subset of ``⌈ρ·N_v⌉`` tokens of every view.
+
+The floor of any token-reduction method: no content, no depth, no memory. It is a drop-kind
+compressor (see `common.drop_reduced`): the kept tokens pass unchanged, the others are represented
+by no token. The PRNG key lives in the state and is split every step, so an episode is reproducible
+from ``seed`` and a batch of robots (``vmap`` over states built with different seeds) draws
+independent subsets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from depthcache_jax.compressors.common import (
+    bump,
+    check_retention,
+    check_views,
+    check_views_frame,
+    drop_reduced,
+    kept_count,
+)
+from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.types import Frame, Reduced
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomDropConfig:
+    """Static config of random drop.
+
+    Attributes:
+      views: camera views in model order (default pi0.5's base + wrist).
+      retention [ρ]: view v keeps exactly ``⌈ρ·N_v⌉`` tokens every frame (see `kept_count`).
+      seed: seed of the PRNG key created by `init`.
+    """
+
+    views: tuple[ViewSpec, ...] = dataclasses.field(default_factory=pi05_views)
+    retention: float = 0.6
+    seed: int = 0
+
+    def __post_init__(self):
+        check_views("RandomDropConfig", self.views)
+        check_retention("RandomDropConfig", self.retention)
+
+    def keep_per_view(self) -> tuple[int, ...]:
+        return tuple(kept_count(v.num_patches, self.retention) for v in self.views)
+
+
+@struct.dataclass
+class RandomDropState:
+    """Carried state of random drop.
+
+    Attributes:
+      key: ``[2]`` uint32, the raw PRNG key (split every step).
+      frame: int32 scalar, frames seen since `init` (saturating).
+    """
+
+    key: jax.Array
+    frame: jax.Array
+
+
+def init(config: RandomDropConfig, seed: int | jax.Array | None = None) -> RandomDropState:
+    """Key from ``config.seed`` (or an explicit ``seed``, e.g. one per robot under ``vmap``)."""
+    seed = config.seed if seed is None else seed
+    return RandomDropState(key=jax.random.PRNGKey(seed), frame=jnp.zeros((), jnp.int32))
+
+
+def step(
+    config: RandomDropConfig, state: RandomDropState, frame: Frame
+) -> tuple[Reduced, RandomDropState]:
+    """Keep ``⌈ρ·N_v⌉`` uniformly random tokens per view (a fresh subset each frame)."""
+    check_views_frame(config.views, frame)
+    key, draw = jax.random.split(state.key)
+    keep = []
+    for index, (view, count) in enumerate(zip(config.views, config.keep_per_view())):
+        # The ranks of i.i.d. uniforms are a uniform random permutation; keep the first `count`.
+        noise = jax.random.uniform(jax.random.fold_in(draw, index), (view.num_patches,))
+        rank = jnp.argsort(jnp.argsort(noise))
+        keep.append(rank < count)
+    reduced = drop_reduced(tuple(frame.tokens), tuple(keep))
+    return reduced, RandomDropState(key=key, frame=bump(state.frame))
