@@ -1,0 +1,62 @@
+"""auxiliary.py: the wrist view's two-state machine over the predicted action chunk."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from core_helpers import small_config
+
+from depthcache_jax.auxiliary import aux_reduce, aux_transition, chunk_signals
+from depthcache_jax.types import AUX_FULL, AUX_MERGE
+
+CFG = small_config()
+
+
+def chunk(motion, gripper):
+    """A 6-step chunk moving ``motion`` per step along x with the given gripper commands."""
+    actions = np.zeros((6, 7), np.float32)
+    actions[:, 0] = motion
+    actions[:, 6] = gripper
+    return jnp.asarray(actions)
+
+
+STABLE = np.full(6, -1.0)
+CLOSING = np.linspace(-1.0, 1.0, 6)
+MID = 0.5 * (CFG.aux_motion_low + CFG.aux_motion_high)
+
+
+@pytest.mark.parametrize(
+    ("mode", "motion", "gripper", "expected"),
+    [
+        (AUX_FULL, 0.8, STABLE, AUX_MERGE),  # transit → Merge
+        (AUX_MERGE, 0.8, STABLE, AUX_MERGE),
+        (AUX_MERGE, 0.0, CLOSING, AUX_FULL),  # grasp → Full-View
+        (AUX_FULL, 0.0, CLOSING, AUX_FULL),
+        (AUX_FULL, 0.0, STABLE, AUX_FULL),  # hovering: stay
+        (AUX_MERGE, 0.0, STABLE, AUX_MERGE),
+        (AUX_FULL, 0.8, CLOSING, AUX_FULL),  # moving while the gripper acts: stay
+        (AUX_MERGE, 0.8, CLOSING, AUX_MERGE),
+        (AUX_FULL, MID, STABLE, AUX_FULL),  # between the thresholds: hysteresis
+        (AUX_MERGE, MID, CLOSING, AUX_MERGE),
+    ],
+)
+def test_transitions(mode, motion, gripper, expected):
+    got = aux_transition(CFG, jnp.asarray(mode, jnp.int32), chunk(motion, gripper))
+    assert int(got) == expected
+
+
+def test_signals_use_the_configured_layout_and_ignore_nan():
+    actions = np.zeros((4, 7), np.float32)
+    actions[:, 1] = 0.3
+    actions[:, 4] = 9.0  # rotation: not translation
+    actions[0, 2] = np.nan
+    motion, gripper_range = chunk_signals(CFG, jnp.asarray(actions))
+    assert abs(float(motion) - 0.3) < 1e-6 and float(gripper_range) == 0.0
+
+
+def test_merge_reduction_size_and_full_view_identity():
+    tokens = jnp.asarray(np.random.default_rng(0).normal(size=(16, 8)).astype(np.float32))
+    merged = np.asarray(aux_reduce(CFG, tokens, jnp.asarray(AUX_MERGE)))
+    kept = (merged == np.arange(16)).sum()
+    assert kept == 16 - int(CFG.aux_merge_ratio * 16)
+    full = np.asarray(aux_reduce(CFG, tokens, jnp.asarray(AUX_FULL)))
+    np.testing.assert_array_equal(full, np.arange(16))
