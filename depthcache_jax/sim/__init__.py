@@ -1,0 +1,42 @@
+"""MJX tabletop scenes rendered to RGB-D in JAX, with tasks and scripted experts.
+
+Public API::
+
+    task = make("pick_place", resolution=224)          # also "stack", "sort", "perturb"
+    state = jax.jit(task.reset)(jax.random.key(0))      # EnvState (a pytree)
+    state = jax.jit(task.step)(state, action)           # action [7]: dxyz, droll, dpitch, dyaw, grip
+    obs = jax.jit(task.observe)(state)                  # Observation: rgb/depth per camera, proprio
+    done = task.success(state)
+    chunk = expert("pick_place")(state, key)            # [10, 7] scripted action chunk
+    rgb, depth = render(task, state.data, "third_person", 224)
+
+Cameras, in observation order: ``third_person`` (static) and ``wrist`` (on the hand). Depth is
+z-depth in metres along the optical axis. See `controller` for the action scaling.
+"""
+
+from depthcache_jax.sim.controller import ACTION_DIM, POS_SCALE, YAW_SCALE
+from depthcache_jax.sim.experts import expert, rollout_expert
+from depthcache_jax.sim.render import SensorModel, apply_sensor, camera_rays, render
+from depthcache_jax.sim.scene import CAMERAS, CUBE_COLORS, Scene, load_scene
+from depthcache_jax.sim.tasks import TASK_NAMES, EnvState, Observation, Task, make
+
+__all__ = [
+    "ACTION_DIM",
+    "CAMERAS",
+    "CUBE_COLORS",
+    "POS_SCALE",
+    "TASK_NAMES",
+    "YAW_SCALE",
+    "EnvState",
+    "Observation",
+    "Scene",
+    "SensorModel",
+    "Task",
+    "apply_sensor",
+    "camera_rays",
+    "expert",
+    "load_scene",
+    "make",
+    "render",
+    "rollout_expert",
+]

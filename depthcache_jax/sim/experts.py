@@ -1,0 +1,238 @@
+"""Scripted experts: closed-loop state machines that read true object poses from the `EnvState`.
+
+An expert is a pure function ``(state, key) -> actions [H, 7]`` (a LIBERO-style action chunk, see
+`depthcache_jax.sim.controller`). It keeps no memory: the phase is recomputed from the state at every
+call, so a caller may execute any prefix of the chunk (e.g. the first 5 of 10) and call again. The
+chunk moves the controller's set point towards the phase's waypoint at up to full speed, predicting
+the set point it will reach after each action, then holds.
+
+Phases for the current stage (the first stage of the plan whose cube is not yet at its
+destination, `depthcache_jax.sim.tasks.stage_done`):
+
+1. gripper closed but not holding the stage's cube (just placed the previous one, or a failed
+   grasp): hold position and open;
+2. not holding it: rise to a safe height if low, move over the cube while turning the yaw to the
+   cube's nearest face, descend to the cube's centre, close;
+3. holding it: lift to the carry height, move over the destination (a per-stage spot in the bin, or
+   the top of the support cube), descend; the stage then counts as done and phase 1 releases it;
+4. all stages done: open, then rise.
+
+All tasks share this state machine because the plan (which cube goes where) is data in the state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from depthcache_jax.sim import controller
+from depthcache_jax.sim.scene import BIN_CENTER, CUBE_HALF, load_scene
+from depthcache_jax.sim.tasks import (
+    DEST_BIN,
+    OPEN_APERTURE,
+    TASK_NAMES,
+    EnvState,
+    aperture,
+    cube_positions,
+    cube_yaws,
+    grasped,
+    stage_done,
+)
+
+#: Grasp-point height while carrying a cube (m): its bottom clears the bin walls and a stacked cube.
+CARRY_Z = 0.15
+#: Height above a cube's centre from which the final descent starts (m).
+APPROACH_DZ = 0.09
+#: Grasp-point height (m) at which a cube is released into the bin.
+BIN_RELEASE_Z = 0.035
+#: Per-stage drop spots in the bin (offsets from its centre, m), so sorted cubes do not pile up.
+BIN_SPOTS = np.array([[-0.035, -0.035], [0.035, 0.0], [-0.035, 0.035]], np.float32)
+#: Alignment tolerances before descending (m, rad).
+XY_TOL = 0.006
+YAW_TOL = 0.05
+
+
+def _wrap_quarter(angle):
+    """Wrap to ``[-π/4, π/4)``: a cube looks the same every quarter turn."""
+    return jnp.mod(angle + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
+
+
+def _waypoint(state: EnvState):
+    """The current phase's (grasp-point target [3], yaw target, gripper command)."""
+    scene = load_scene()
+    data = state.data
+    ee = data.qpos[0:3]
+    yaw = data.qpos[3]
+    ap = aperture(data)
+    pos = cube_positions(scene, data)
+    done = stage_done(scene, state)
+    held = grasped(scene, data)
+
+    stage = jnp.argmax(~done)
+    all_done = jnp.all(done)
+    obj = jnp.maximum(state.plan_obj[stage], 0)
+    dest = state.plan_dest[stage]
+    cube = pos[obj]
+    holding = held[obj]
+
+    # Destination of the grasp point for the carried cube.
+    spot = jnp.asarray(BIN_CENTER) + jnp.asarray(BIN_SPOTS)[stage]
+    support = pos[jnp.maximum(dest, 0)]
+    dest_pt = jnp.where(
+        dest == DEST_BIN,
+        jnp.concatenate([spot, jnp.array([BIN_RELEASE_Z])]),
+        support + jnp.array([0.0, 0.0, 2 * CUBE_HALF + 0.004]),
+    )
+
+    # Phase 3: carry.
+    d_err = jnp.linalg.norm(ee[:2] - dest_pt[:2])
+    lift_first = (ee[2] < CARRY_Z - 0.02) & (d_err > 0.03)
+    carry = jnp.where(
+        d_err > XY_TOL,
+        jnp.where(
+            lift_first,
+            jnp.array([ee[0], ee[1], CARRY_Z]),
+            jnp.concatenate([dest_pt[:2], jnp.array([CARRY_Z])]),
+        ),
+        dest_pt,
+    )
+
+    # Phase 2: approach, align, descend, close.
+    yaw_goal = yaw + _wrap_quarter(cube_yaws(scene, data)[obj] - yaw)
+    o_err = jnp.linalg.norm(ee[:2] - cube[:2])
+    approach_z = cube[2] + APPROACH_DZ
+    aligned = (o_err < XY_TOL) & (jnp.abs(yaw_goal - yaw) < YAW_TOL)
+    rise_first = (ee[2] < approach_z - 0.02) & (o_err > 0.02)
+    approach = jnp.where(
+        aligned,
+        cube,
+        jnp.where(
+            rise_first,
+            jnp.array([ee[0], ee[1], approach_z]),
+            jnp.concatenate([cube[:2], approach_z[None]]),
+        ),
+    )
+    close_now = aligned & (jnp.abs(ee[2] - cube[2]) < 0.008)
+
+    # Phase 1: the gripper is (partly) closed but holds nothing useful.
+    closing_on_cube = (
+        (o_err < 0.012) & (jnp.abs(ee[2] - cube[2]) < 0.012) & (ap > 2 * CUBE_HALF - 0.012)
+    )
+    is_open = ap > OPEN_APERTURE
+
+    hold = ee
+    target = jnp.where(
+        all_done,
+        jnp.where(is_open, jnp.array([ee[0], ee[1], 0.22]), hold),
+        jnp.where(
+            holding,
+            carry,
+            jnp.where(is_open, approach, jnp.where(closing_on_cube, cube, hold)),
+        ),
+    )
+    grip = jnp.where(
+        all_done,
+        -1.0,
+        jnp.where(
+            holding,
+            1.0,
+            jnp.where(
+                is_open, jnp.where(close_now, 1.0, -1.0), jnp.where(closing_on_cube, 1.0, -1.0)
+            ),
+        ),
+    )
+    turn = ~all_done & ~holding & is_open
+    yaw_target = jnp.where(turn, yaw_goal, data.ctrl[3])
+    return target, yaw_target, grip
+
+
+def expert_chunk(state: EnvState, key: jax.Array, horizon: int = 10) -> Float[Array, "H 7"]:
+    """The scripted expert's action chunk for one state (see the module docstring).
+
+    Args:
+      state: an `EnvState` of any task.
+      key: PRNG key (unused: the expert is deterministic; kept for the policy signature).
+      horizon: chunk length ``H``.
+
+    Returns:
+      ``[H, 7]`` float32 actions in ``[-1, 1]``.
+    """
+    del key
+    target, yaw_target, grip = _waypoint(state)
+    start = (state.data.ctrl[0:3], state.data.ctrl[3])
+
+    def one(carry, _):
+        pos, yaw = carry
+        dpos = jnp.clip((target - pos) / controller.POS_SCALE, -1.0, 1.0)
+        dyaw = jnp.clip((yaw_target - yaw) / controller.YAW_SCALE, -1.0, 1.0)
+        action = jnp.concatenate([dpos, jnp.zeros(2), dyaw[None], grip[None]])
+        new = (pos + dpos * controller.POS_SCALE, yaw + dyaw * controller.YAW_SCALE)
+        return new, action.astype(jnp.float32)
+
+    _, actions = jax.lax.scan(one, start, None, length=horizon)
+    return actions
+
+
+def expert(name: str, horizon: int = 10) -> Callable[[EnvState, jax.Array], jax.Array]:
+    """The scripted expert of task ``name`` as a pure ``(state, key) -> [horizon, 7]`` function.
+
+    Every task uses the same closed-loop state machine (`expert_chunk`); the task's plan is read
+    from the state, so the returned function works for states of that task (and in fact any task).
+    """
+    if name not in TASK_NAMES:
+        raise ValueError(f"expert: unknown task {name!r}; expected one of {TASK_NAMES}")
+    if horizon < 1:
+        raise ValueError(f"expert: horizon must be >= 1, got {horizon}")
+
+    def policy(state: EnvState, key: jax.Array) -> jax.Array:
+        return expert_chunk(state, key, horizon)
+
+    policy.__doc__ = f"Scripted expert for {name!r}: (state, key) -> [{horizon}, 7] actions."
+    return policy
+
+
+def rollout_expert(
+    task,
+    state: EnvState,
+    num_steps: int,
+    *,
+    horizon: int = 10,
+    execute: int = 5,
+    key: jax.Array | None = None,
+) -> tuple[EnvState, jax.Array]:
+    """Run the expert closed loop for ``num_steps`` control steps inside one `jax.lax.scan`.
+
+    The expert is called every ``execute`` steps and the first ``execute`` actions of its chunk
+    are executed (receding horizon), as a chunked policy would be. No images are rendered.
+
+    Args:
+      task: a `depthcache_jax.sim.tasks.Task`.
+      state: initial `EnvState` (vmap this function for a batch).
+      num_steps: control steps to run (static).
+      horizon: chunk length requested from the expert.
+      execute: actions executed per chunk (``<= horizon``).
+      key: PRNG key passed to the expert (default: ``state.key``).
+
+    Returns:
+      ``(final_state, success_trace)`` with ``success_trace`` ``[num_steps]`` bool after each step.
+    """
+    if not 1 <= execute <= horizon:
+        raise ValueError(f"rollout_expert: need 1 <= execute <= horizon, got {execute}, {horizon}")
+    policy = expert(task.name, horizon)
+    key = state.key if key is None else key
+
+    def body(carry, t):
+        st, chunk = carry
+        chunk = jax.lax.cond(
+            t % execute == 0, lambda: policy(st, jax.random.fold_in(key, t)), lambda: chunk
+        )
+        st = task.step(st, chunk[t % execute])
+        return (st, chunk), task.success(st)
+
+    init_chunk = jnp.zeros((horizon, controller.ACTION_DIM), jnp.float32)
+    (state, _), trace = jax.lax.scan(body, (state, init_chunk), jnp.arange(num_steps))
+    return state, trace
