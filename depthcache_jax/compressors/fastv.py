@@ -12,14 +12,18 @@ compressor it is of kind ``"model"``:
 
 Retention ρ = 1 − R counts over all image tokens of the model call together (FastV ranks them
 jointly, not per camera): ``keep_for(N) = ⌈ρ·N⌉`` (see `common.kept_count`); pi0.5 at ρ = 0.6
-keeps 308 of 512. The score: the paper averages the attention over all queries, the public code
-uses the last query only; ``score`` names which one the model should use (default the paper's).
+keeps 308 of 512.
+
+The model side is `depthcache_jax.models.FastVPrune` (build it with `FastVConfig.model_prune`):
+layers ``0 .. K−1`` see every token, the image tokens are ranked by the attention they received in
+layer K−1 (the last full layer, as FastV's code does), averaged over heads and the valid text
+queries (the paper averages over all queries, the code uses the last query; the model's choice is
+the statistic DepthCache also reads), and layers ``K ..`` run on the kept ones only.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -50,22 +54,17 @@ class FastVConfig:
         default R = 50% is ``retention=0.5``).
       prune_layer [K]: the LLM layer whose attention ranks the image tokens; layers ``>= K`` run on
         the kept tokens only. FastV's default K = 2.
-      score: ``"mean_query"`` (the paper: received attention averaged over all queries and heads) or
-        ``"last_query"`` (the public code: the last query's attention).
     """
 
     views: tuple[ViewSpec, ...] = dataclasses.field(default_factory=pi05_views)
     retention: float = 0.6
     prune_layer: int = 2
-    score: Literal["mean_query", "last_query"] = "mean_query"
 
     def __post_init__(self):
         check_views("FastVConfig", self.views)
         check_retention("FastVConfig", self.retention)
         if self.prune_layer < 1:
             raise ValueError(f"FastVConfig.prune_layer must be >= 1, got {self.prune_layer}")
-        if self.score not in ("mean_query", "last_query"):
-            raise ValueError(f"FastVConfig.score: 'mean_query' or 'last_query', got {self.score!r}")
 
     @property
     def num_image_tokens(self) -> int:
@@ -79,6 +78,17 @@ class FastVConfig:
     def keep(self) -> int:
         """`keep_for` of this layout's N (308 for pi0.5 at ρ = 0.6)."""
         return self.keep_for(self.num_image_tokens)
+
+    def model_prune(self, num_image_tokens: int | None = None):
+        """The model's static prune hook, ``models.FastVPrune(layer=K, keep=keep_for(N))``.
+
+        ``num_image_tokens`` defaults to this layout's N; pass the model call's ``T_img`` when it
+        differs (e.g. openpi's fixed three-camera layout with a masked camera).
+        """
+        from depthcache_jax.models import FastVPrune  # local: compressors need no model otherwise
+
+        count = self.num_image_tokens if num_image_tokens is None else num_image_tokens
+        return FastVPrune(layer=self.prune_layer, keep=self.keep_for(count))
 
 
 def keep_mask(scores: Float[Array, " N"], keep: int) -> Bool[Array, " N"]:
