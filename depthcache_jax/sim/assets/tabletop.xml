@@ -17,6 +17,12 @@
     <flag warmstart="enable"/>
   </option>
 
+  <custom>
+    <!-- MJX keeps only the 32 deepest contacts (of 108 candidates): 4x fewer constraint rows; three
+         resting cubes plus a grasp need about 20. -->
+    <numeric name="max_contact_points" data="32"/>
+  </custom>
+
   <visual>
     <global offwidth="640" offheight="640"/>
   </visual>

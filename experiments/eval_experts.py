@@ -1,0 +1,121 @@
+"""Measure the scripted experts' success rate per task over many random initialisations (vmap).
+
+No images are rendered (the experts read true poses). Each episode runs the task's ``max_steps``
+control steps with the expert replanning every ``--execute`` steps (chunks of ``--horizon``);
+success is the task predicate at the final step.
+
+Usage::
+
+    python experiments/eval_experts.py                  # 64 seeds per task, CPU
+    python experiments/eval_experts.py --seeds 16 --tasks pick_place
+
+Writes ``experiments/results/experts.{json,md}`` (command, commit, device, date, per-task rates).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from depthcache_jax import sim  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
+    except Exception:  # noqa: BLE001 - provenance only
+        return "unknown"
+
+
+def evaluate(name: str, seeds: int, horizon: int, execute: int, seed0: int) -> dict:
+    """Success statistics of the expert of task ``name`` over ``seeds`` initialisations."""
+    task = sim.make(name, resolution=16)
+    keys = jax.random.split(jax.random.key(seed0), seeds)
+    states = jax.jit(jax.vmap(task.reset))(keys)
+    run = jax.jit(
+        jax.vmap(
+            lambda s: sim.rollout_expert(task, s, task.max_steps, horizon=horizon, execute=execute)
+        )
+    )
+    start = time.perf_counter()
+    final, trace = run(states)
+    trace = np.asarray(trace)
+    elapsed = time.perf_counter() - start
+    first = np.where(trace.any(axis=1), trace.argmax(axis=1), -1)
+    out = {
+        "task": name,
+        "instruction": task.instruction,
+        "seeds": seeds,
+        "max_steps": task.max_steps,
+        "success_rate": float(trace[:, -1].mean()),
+        "ever_success_rate": float(trace.any(axis=1).mean()),
+        "mean_steps_to_success": float(first[first >= 0].mean()) if (first >= 0).any() else None,
+        "failed_seeds": [int(i) for i in np.nonzero(~trace[:, -1])[0]],
+        "seconds_incl_compile": round(elapsed, 1),
+    }
+    if task.perturb:
+        out["push_fired_rate"] = float(np.asarray(final.pushed).mean())
+    return out
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", nargs="+", default=list(sim.TASK_NAMES))
+    parser.add_argument("--seeds", type=int, default=64)
+    parser.add_argument("--horizon", type=int, default=10)
+    parser.add_argument("--execute", type=int, default=5)
+    parser.add_argument("--seed0", type=int, default=1234)
+    parser.add_argument("--out", default=str(RESULTS / "experts"))
+    args = parser.parse_args(argv)
+
+    rows = []
+    for name in args.tasks:
+        row = evaluate(name, args.seeds, args.horizon, args.execute, args.seed0)
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    meta = {
+        "command": "python " + " ".join([sys.argv[0], *(argv or sys.argv[1:])]),
+        "commit": _commit(),
+        "device": str(jax.devices()[0]),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "horizon": args.horizon,
+        "execute": args.execute,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps({**meta, "tasks": rows}, indent=2) + "\n")
+    lines = [
+        "# Scripted expert success",
+        "",
+        f"Command: `{meta['command']}`  ",
+        f"Commit: `{meta['commit']}`, device: `{meta['device']}`, date: {meta['date']}  ",
+        f"Chunks of {args.horizon} actions, first {args.execute} executed, no rendering.",
+        "",
+        "| task | seeds | steps | success | ever succeeded | mean steps to success |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        steps = r["mean_steps_to_success"]
+        lines.append(
+            f"| {r['task']} | {r['seeds']} | {r['max_steps']} | {r['success_rate']:.3f} | "
+            f"{r['ever_success_rate']:.3f} | {steps if steps is None else round(steps, 1)} |"
+        )
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
