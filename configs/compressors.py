@@ -27,6 +27,15 @@ The entries (ρ = share of the N = 512 pi0.5 patch tokens kept; counts use ⌈ρ
 * ``fastv`` — FastV inside the LLM: all tokens pass here; the model keeps the top ⌈ρ·N⌉ image
   tokens by attention after layer K = ``prune_layer`` (``config.model_prune()``).
 
+Not registered — VLA-Cache (reuse of static tokens' per-layer K/V from the previous step). Its
+mechanism lives inside the language model across control steps: the K/V of the static, low-attention
+image tokens at layers [2, 6, 9, 11] must be carried from the previous call's prefix pass into this
+one. A pre-LLM compressor only chooses which tokens enter the model, so it cannot express it, and
+``models.sample_actions`` rebuilds its prefix K/V cache every call by design (one call = one pure
+function of the observation). An honest version needs a model entry point that takes and returns a
+per-layer prefix cache plus a reuse mask; registering a token-dropping stand-in under its name would
+misreport the method.
+
 Results: none yet (the latency and success drivers will record theirs under experiments/results/).
 """
 

@@ -101,6 +101,37 @@ def test_get_applies_overrides_and_rejects_unknown_ones():
         compressors.get("identity", retention=0.5)
 
 
+def test_equal_compressors_share_a_jit_cache_as_static_arguments():
+    traces = []
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def run(compressor, state, frame):
+        traces.append(compressor.name)
+        return compressor.step(state, frame)
+
+    views = fakes.small_views()
+    frame = fakes.fake_frame(views, np.random.default_rng(0))
+    first = compressors.get("identity", views=views)
+    second = compressors.get("identity", views=views)  # a distinct but equal object
+    assert first is not second and first == second
+    run(first, first.init(), frame)
+    run(second, second.init(), frame)
+    assert len(traces) == 1
+    run(compressors.get("tome_uniform", views=views), first.init(), frame)
+    assert len(traces) == 2
+
+
+def test_model_prune_only_for_model_kind():
+    for name in compressors.names():
+        compressor = compressors.get(name)
+        prune = compressor.model_prune()
+        if compressor.kind == compressors.MODEL:
+            assert (prune.layer, prune.keep) == (2, 308)
+            assert compressor.model_prune(768).keep == compressors.kept_count(768, 0.6)
+        else:
+            assert prune is None
+
+
 def test_register_a_user_compressor():
     def factory():
         base = compressors.get("identity")

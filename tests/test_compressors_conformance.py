@@ -15,6 +15,7 @@ unchanged by a step, finite outputs on bad depth, `compact` never drops a valid 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import fakes
@@ -226,3 +227,17 @@ def test_compact_never_drops_a_valid_token(name):
             atol=1e-4,
         )
         np.testing.assert_array_equal(positions[: capacity - 1], valid_positions[: capacity - 1])
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_wrist_view_without_depth(name):
+    """The wrist view may come without depth (``depth_shape=None``, ``Frame.depth[1] = None``)."""
+    views = (VIEWS[0], dataclasses.replace(VIEWS[1], depth_shape=None))
+    compressor = compressors.get(name, views=views)
+    frames = fakes.fake_episode(views, 6, seed=3)
+    assert frames[0].depth[1] is None
+    step = jax.jit(compressor.step, compiler_options=FAST_COMPILE)
+    state = compressor.init()
+    for frame in frames:
+        reduced, state = step(state, frame)
+        check_reduced(compressor, frame, reduced)

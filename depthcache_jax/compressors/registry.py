@@ -59,7 +59,19 @@ class Compressor:
 
     @property
     def views(self):
+        """The camera layout the compressor expects (``config.views``)."""
         return self.config.views
+
+    def model_prune(self, num_image_tokens: int | None = None):
+        """The model's static prune hook for a ``"model"``-kind compressor (FastV), else None.
+
+        Lets a rollout treat every compressor alike::
+
+            actions, attention, *_ = sample_actions(..., prune=compressor.model_prune(t_img))
+        """
+        if self.kind != MODEL:
+            return None
+        return self.config.model_prune(num_image_tokens)
 
     def replace(self, **overrides) -> Compressor:
         """The same compressor with config fields changed (``dataclasses.replace`` on the config)."""
