@@ -96,6 +96,7 @@ def fake_frame(
 def fake_episode(
     views: tuple[ViewSpec, ...], length: int, seed: int = 0, bad_depth: str | None = None
 ) -> list[Frame]:
+    """``length`` consecutive fake frames, reproducible from ``seed``."""
     rng = np.random.default_rng(seed)
     return [fake_frame(views, rng, t, bad_depth) for t in range(length)]
 
@@ -103,7 +104,3 @@ def fake_episode(
 def stack(trees):
     """Stacks a list of pytrees along a new leading axis (for ``vmap`` and ``lax.scan``)."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
-
-def unstack(tree, length: int):
-    return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(length)]

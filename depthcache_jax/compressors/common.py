@@ -56,6 +56,7 @@ def check_views(owner: str, views: tuple[ViewSpec, ...]) -> None:
 
 
 def check_retention(owner: str, retention: float) -> None:
+    """Static validation of a retention ρ ∈ (0, 1] (raises naming ``owner``)."""
     if not 0.0 < retention <= 1.0:
         raise ValueError(f"{owner}.retention must be in (0, 1], got {retention}")
 
@@ -97,10 +98,12 @@ class CounterState:
 
 
 def init_counter() -> CounterState:
+    """A `CounterState` at frame 0."""
     return CounterState(frame=jnp.zeros((), jnp.int32))
 
 
 def identity_assignment(view: ViewSpec) -> Int[Array, " N_v"]:
+    """The view-local identity topology: every patch is its own token."""
     return jnp.arange(view.num_patches, dtype=jnp.int32)
 
 

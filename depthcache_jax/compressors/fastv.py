@@ -68,6 +68,7 @@ class FastVConfig:
 
     @property
     def num_image_tokens(self) -> int:
+        """N: the image tokens of this layout, all views together."""
         return sum(v.num_patches for v in self.views)
 
     def keep_for(self, num_image_tokens: int) -> int:
@@ -102,6 +103,7 @@ def keep_mask(scores: Float[Array, " N"], keep: int) -> Bool[Array, " N"]:
 
 
 def init(config: FastVConfig) -> CounterState:
+    """A frame counter: FastV keeps no memory across model calls."""
     del config
     return init_counter()
 

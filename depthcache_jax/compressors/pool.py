@@ -22,6 +22,7 @@ from typing import Literal
 
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, Int
 
 from depthcache_jax.compressors.common import (
     CounterState,
@@ -73,6 +74,7 @@ class PoolConfig:
             )
 
     def blocks_per_view(self) -> tuple[int, ...]:
+        """2×2 blocks each view pools, ``b_v``."""
         return tuple(
             pooled_blocks(v.num_patches, block_members(v.grid).shape[0], self.retention)
             for v in self.views
@@ -80,11 +82,14 @@ class PoolConfig:
 
 
 def init(config: PoolConfig) -> CounterState:
+    """Nothing is carried across frames except a frame counter (blocks are chosen per frame)."""
     del config
     return init_counter()
 
 
-def view_assignment(config: PoolConfig, view: ViewSpec, tokens, count: int):
+def view_assignment(
+    config: PoolConfig, view: ViewSpec, tokens: Float[Array, "N_v D"], count: int
+) -> Int[Array, " N_v"]:
     """View-local topology: the patches of the chosen blocks map to the block's top-left patch."""
     identity = jnp.arange(view.num_patches, dtype=jnp.int32)
     members = block_members(view.grid)

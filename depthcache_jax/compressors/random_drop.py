@@ -46,6 +46,7 @@ class RandomDropConfig:
         check_retention("RandomDropConfig", self.retention)
 
     def keep_per_view(self) -> tuple[int, ...]:
+        """Tokens each view keeps, ``⌈ρ·N_v⌉``."""
         return tuple(kept_count(v.num_patches, self.retention) for v in self.views)
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
 
 from depthcache_jax.compressors.common import (
     CounterState,
@@ -67,6 +68,7 @@ class ToMeUniformConfig:
         check_retention("ToMeUniformConfig", self.retention)
 
     def keep_per_view(self) -> tuple[int, ...]:
+        """Tokens each view keeps, ``⌈ρ·N_v⌉``."""
         return tuple(kept_count(v.num_patches, self.retention) for v in self.views)
 
 
@@ -76,7 +78,7 @@ def init(config: ToMeUniformConfig) -> CounterState:
     return init_counter()
 
 
-def view_assignment(tokens, keep: int):
+def view_assignment(tokens: Float[Array, "N_v D"], keep: int) -> Int[Array, " N_v"]:
     """The view-local topology after merging ``tokens [N_v, D]`` down to ``keep`` tokens."""
     num = tokens.shape[0]
     rounds = rounds_needed(num, keep)
