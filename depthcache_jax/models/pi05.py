@@ -86,10 +86,13 @@ def _dense(params: Mapping[str, jax.Array], x: jax.Array, dtype: jnp.dtype) -> j
     return x.astype(dtype) @ params["kernel"].astype(dtype) + params["bias"].astype(dtype)
 
 
+@functools.partial(jax.jit, static_argnames="config")
 def init_params(config: ModelConfig, key: jax.Array) -> dict:
     """Random parameters with openpi's tree (``PaliGemma/img``, ``PaliGemma/llm``, four heads).
 
-    Params are created in ``config.param_dtype`` (float32 like openpi). For the full config build
+    Params are created in ``config.param_dtype`` (float32 like openpi); jitted. As in openpi, the
+    adaptive-norm ``Dense_0`` layers start at zero, so a freshly initialised action expert ignores
+    the prefix until trained (tests perturb them). For the full config build
     the tree abstractly: ``jax.eval_shape(functools.partial(init_params, config), key)``.
 
     Returns:
@@ -585,17 +588,22 @@ def compute_loss(
     key: jax.Array,
     *,
     image_sizes: jax.Array | None = None,
+    noise: jax.Array | None = None,
+    time: jax.Array | None = None,
 ) -> jax.Array:
     """Flow-matching loss per action step ``[B, H]`` (openpi's ``compute_loss``).
 
     ``t ~ Beta(1.5, 1)·0.999 + 0.001``, ``x_t = t·noise + (1 − t)·actions``, target
     ``u_t = noise − actions``; the loss is ``mean_A (v_t − u_t)²``. ``actions`` ``[B, H, A]`` are
-    normalised and padded to ``config.action_dim``.
+    normalised and padded to ``config.action_dim``. ``noise`` ``[B, H, A]`` and ``time`` ``[B]``
+    may be given (then ``key`` is not used for them).
     """
     noise_key, time_key = jax.random.split(key)
     batch = actions.shape[0]
-    noise = jax.random.normal(noise_key, actions.shape, jnp.float32)
-    time = jax.random.beta(time_key, 1.5, 1.0, (batch,)) * 0.999 + 0.001
+    if noise is None:
+        noise = jax.random.normal(noise_key, actions.shape, jnp.float32)
+    if time is None:
+        time = jax.random.beta(time_key, 1.5, 1.0, (batch,)) * 0.999 + 0.001
     x_t = time[:, None, None] * noise + (1.0 - time[:, None, None]) * actions
     v_t = joint_velocity(
         config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask, x_t,

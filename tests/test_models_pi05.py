@@ -1,0 +1,273 @@
+"""pi0.5 model on the tiny config: masks, positions, attention, lean layout, FastV, compile counts."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from models_reference import prefix_attention, random_params
+
+from depthcache_jax import models
+from depthcache_jax.models import pi05
+
+CONFIG = models.get_config("tiny")
+BATCH, TEXT_LEN = 2, 16
+N = CONFIG.tokens_per_camera  # 16 tokens per camera
+
+
+@pytest.fixture(scope="module")
+def params():
+    return random_params(CONFIG)
+
+
+def _text(valid=(9, 13)):
+    tokens = np.zeros((BATCH, TEXT_LEN), np.int32)
+    mask = np.zeros((BATCH, TEXT_LEN), bool)
+    rng = np.random.default_rng(1)
+    for b, count in enumerate(valid):
+        tokens[b, :count] = rng.integers(1, CONFIG.vocab_size, count)
+        mask[b, :count] = True
+    return tokens, mask
+
+
+@pytest.fixture(scope="module")
+def batch(params):
+    """openpi's fixed layout: 3 cameras × 16 tokens; example 1's right wrist is masked."""
+    rng = np.random.default_rng(0)
+    images = {
+        name: rng.integers(0, 256, (BATCH, 24, 32, 3), dtype=np.uint8) for name in CONFIG.cameras
+    }
+    tokens = models.encode_images(CONFIG, params, images)
+    camera_mask = np.array([[True, True, True], [True, True, False]])
+    image_tokens, image_mask = models.concat_cameras(tokens, jnp.asarray(camera_mask))
+    text_tokens, text_mask = _text()
+    noise = rng.normal(size=(BATCH, CONFIG.action_horizon, CONFIG.action_dim)).astype(np.float32)
+    return dict(
+        image_tokens=image_tokens,
+        image_mask=image_mask,
+        text_tokens=jnp.asarray(text_tokens),
+        text_mask=jnp.asarray(text_mask),
+        noise=jnp.asarray(noise),
+    )
+
+
+def _sample(params, b, config=CONFIG, positions=None, **kwargs):
+    return models.sample_actions(
+        config, params, b["image_tokens"], b["image_mask"], positions, b["text_tokens"],
+        b["text_mask"], jax.random.key(0), noise=b["noise"], **kwargs,
+    )  # fmt: skip
+
+
+def test_encode_images_shapes_and_input_kinds(params):
+    rng = np.random.default_rng(0)
+    uint8 = rng.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+    as_float = uint8.astype(np.float32) / 255.0 * 2.0 - 1.0
+    from_uint8 = models.encode_images(CONFIG, params, {"base_0_rgb": uint8})
+    from_float = models.encode_images(CONFIG, params, {"base_0_rgb": as_float})
+    assert len(from_uint8) == 1 and from_uint8[0].shape == (2, N, CONFIG.width)
+    np.testing.assert_allclose(from_uint8[0], from_float[0], atol=1e-5)
+    with pytest.raises(ValueError, match="unknown cameras"):
+        models.encode_images(CONFIG, params, {"top_rgb": uint8})
+
+
+def test_resize_with_pad_keeps_aspect_and_pads_black():
+    image = jnp.ones((1, 16, 32, 3))
+    out = pi05.resize_with_pad(image, 32, 32)
+    assert out.shape == (1, 32, 32, 3)
+    np.testing.assert_array_equal(out[0, :8], -1.0)
+    np.testing.assert_array_equal(out[0, 24:], -1.0)
+    np.testing.assert_allclose(out[0, 8:24], 1.0)
+
+
+def test_prefix_positions_rules():
+    image_mask = jnp.array([[True, True, False, True]])
+    text_mask = jnp.array([[True, True, False]])
+    positions, offset = models.prefix_positions(image_mask, text_mask)
+    np.testing.assert_array_equal(positions, [[0, 1, 1, 2, 3, 4, 4]])  # openpi cumsum(mask) - 1
+    assert int(offset[0]) == 5  # number of valid prefix tokens
+    # explicit original patch ids: text continues after the largest valid id, suffix after it
+    explicit = jnp.array([[0, 5, 11, 7]])
+    positions, offset = models.prefix_positions(image_mask, text_mask, explicit)
+    np.testing.assert_array_equal(positions, [[0, 5, 11, 7, 8, 9, 9]])
+    assert int(offset[0]) == 10
+    # cumsum(mask) - 1 given explicitly is the same as the default rule
+    cumsum = jnp.cumsum(image_mask, axis=1) - 1
+    np.testing.assert_array_equal(
+        models.prefix_positions(image_mask, text_mask, cumsum)[0][:, [0, 1, 3, 4, 5]],
+        models.prefix_positions(image_mask, text_mask)[0][:, [0, 1, 3, 4, 5]],
+    )
+    no_image = models.prefix_positions(jnp.zeros((1, 2), bool), text_mask, jnp.array([[3, 4]]))
+    np.testing.assert_array_equal(no_image[0][0, 2:4], [0, 1])
+
+
+def test_outputs_shapes_and_finite(params, batch):
+    actions, attention = _sample(params, batch)
+    assert actions.shape == (BATCH, CONFIG.action_horizon, CONFIG.action_dim)
+    assert attention.shape == (BATCH, 3 * N) and attention.dtype == jnp.float32
+    assert np.isfinite(actions).all() and np.isfinite(attention).all()
+    np.testing.assert_array_equal(attention[1, 2 * N :], 0.0)  # masked camera gets none
+    assert (attention.sum(axis=1) < 1.0).all()  # text also attends to text
+
+
+def test_masked_tokens_do_not_change_outputs(params, batch):
+    actions, attention = _sample(params, batch)
+    rng = np.random.default_rng(5)
+    garbage = dict(batch)
+    noise = jnp.asarray(rng.normal(0, 100, batch["image_tokens"].shape), jnp.float32)
+    garbage["image_tokens"] = jnp.where(
+        batch["image_mask"][..., None], batch["image_tokens"], noise
+    )
+    random_ids = jnp.asarray(rng.integers(1, CONFIG.vocab_size, batch["text_tokens"].shape))
+    garbage["text_tokens"] = jnp.where(batch["text_mask"], batch["text_tokens"], random_ids)
+    actions2, attention2 = _sample(params, garbage)
+    np.testing.assert_allclose(actions2, actions, atol=1e-6)
+    np.testing.assert_allclose(attention2, attention, atol=1e-7)
+
+
+def test_attention_equals_explicit_reference(params, batch):
+    positions = np.asarray(
+        models.prefix_positions(batch["image_mask"], batch["text_mask"])[0]
+    )  # fmt: skip
+    reference = prefix_attention(
+        CONFIG, params, batch["image_tokens"], np.asarray(batch["image_mask"]),
+        batch["text_tokens"], np.asarray(batch["text_mask"]), positions,
+    )  # fmt: skip
+    _, attention = _sample(params, batch)
+    np.testing.assert_allclose(attention, reference.mean(axis=0), rtol=1e-4, atol=1e-6)
+    _, layer1 = _sample(params, batch, attention_layers=(1,))
+    np.testing.assert_allclose(layer1, reference[1], rtol=1e-4, atol=1e-6)
+
+
+def test_lean_layout_equals_fixed_layout(params, batch):
+    """Dropping example-1-style masked cameras and text padding is output-preserving."""
+    fixed = dict(batch)
+    fixed["image_mask"] = batch["image_mask"].at[:, 2 * N :].set(False)  # right wrist off for all
+    fixed["image_tokens"] = batch["image_tokens"].at[:, 2 * N :].set(0.0)
+    actions_fixed, attention_fixed = _sample(params, fixed)
+    lean = dict(fixed)
+    lean["image_tokens"] = fixed["image_tokens"][:, : 2 * N]
+    lean["image_mask"] = fixed["image_mask"][:, : 2 * N]
+    # both examples' text trimmed to the longest valid prompt (13); example 0 keeps 4 pads
+    lean["text_tokens"] = fixed["text_tokens"][:, :13]
+    lean["text_mask"] = fixed["text_mask"][:, :13]
+    actions_lean, attention_lean = _sample(params, lean)
+    np.testing.assert_allclose(actions_lean, actions_fixed, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(attention_lean, attention_fixed[:, : 2 * N], rtol=1e-5, atol=1e-7)
+
+
+def test_explicit_positions_shift_is_invariant(params, batch):
+    """Explicit ids: text and suffix offsets follow, so a global shift changes nothing (RoPE)."""
+    cumsum = jnp.cumsum(batch["image_mask"], axis=1) - 1
+    actions, attention = _sample(params, batch)
+    actions_same, _ = _sample(params, batch, positions=cumsum)
+    np.testing.assert_allclose(actions_same, actions, atol=1e-6)
+    actions_shift, attention_shift = _sample(params, batch, positions=cumsum + 7)
+    np.testing.assert_allclose(actions_shift, actions, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(attention_shift, attention, rtol=1e-4, atol=1e-6)
+    # original patch ids with a gap after a dropped token: a valid, different layout
+    gapped = jnp.broadcast_to(jnp.arange(3 * N) * 2, cumsum.shape)
+    actions_gap, _ = _sample(params, batch, positions=gapped)
+    assert np.isfinite(actions_gap).all()
+    assert np.abs(actions_gap - actions).max() > 1e-6
+
+
+def test_proportional_attention(params, batch):
+    actions, attention = _sample(params, batch)
+    ones = jnp.ones(batch["image_mask"].shape, jnp.int32)
+    actions_ones, attention_ones = _sample(params, batch, image_sizes=ones)
+    np.testing.assert_allclose(actions_ones, actions, atol=1e-6)
+    np.testing.assert_allclose(attention_ones, attention, atol=1e-7)
+    sizes = jnp.asarray(np.random.default_rng(2).integers(1, 5, ones.shape), jnp.int32)
+    positions = np.asarray(models.prefix_positions(batch["image_mask"], batch["text_mask"])[0])
+    reference = prefix_attention(
+        CONFIG, params, batch["image_tokens"], np.asarray(batch["image_mask"]),
+        batch["text_tokens"], np.asarray(batch["text_mask"]), positions, np.asarray(sizes),
+    )  # fmt: skip
+    actions_sized, attention_sized = _sample(params, batch, image_sizes=sizes)
+    np.testing.assert_allclose(attention_sized, reference.mean(axis=0), rtol=1e-4, atol=1e-6)
+    assert np.abs(actions_sized - actions).max() > 1e-6
+
+
+def test_fastv_keeps_top_k_and_full_keep_is_identity(params, batch):
+    keep = 20
+    actions, attention = _sample(params, batch)
+    positions = np.asarray(models.prefix_positions(batch["image_mask"], batch["text_mask"])[0])
+    reference = prefix_attention(
+        CONFIG, params, batch["image_tokens"], np.asarray(batch["image_mask"]),
+        batch["text_tokens"], np.asarray(batch["text_mask"]), positions,
+    )  # fmt: skip
+    pruned_actions, pruned_attention, kept = _sample(
+        params, batch, prune=models.FastVPrune(layer=1, keep=keep)
+    )
+    for b in range(BATCH):
+        scores = np.where(np.asarray(batch["image_mask"][b]), reference[0, b], -np.inf)
+        expected = np.zeros(3 * N, bool)
+        expected[np.argsort(-scores, kind="stable")[:keep]] = True
+        np.testing.assert_array_equal(kept[b], expected)
+    _, after_cut, _ = _sample(
+        params, batch, prune=models.FastVPrune(layer=1, keep=keep), attention_layers=(1,)
+    )
+    np.testing.assert_array_equal(after_cut[~np.asarray(kept)], 0.0)  # pruned: no attention
+    assert (after_cut[np.asarray(kept)] > 0).all()
+    assert np.isfinite(pruned_actions).all()
+    full_actions, full_attention, full_kept = _sample(
+        params, batch, prune=models.FastVPrune(layer=1, keep=3 * N)
+    )
+    np.testing.assert_array_equal(full_kept, batch["image_mask"])
+    np.testing.assert_allclose(full_actions, actions, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(full_attention, attention, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="prune"):
+        _sample(params, batch, prune=models.FastVPrune(layer=CONFIG.depth, keep=4))
+
+
+def test_cached_sampling_matches_joint_pass(params, batch):
+    """One Euler step over the KV cache equals openpi's joint prefix+suffix (training) pass."""
+    one_step = CONFIG.replace(num_steps=1)
+    actions, _ = _sample(params, batch, config=one_step)
+    velocity = pi05.joint_velocity(
+        CONFIG, params, batch["image_tokens"], batch["image_mask"], None, batch["text_tokens"],
+        batch["text_mask"], batch["noise"], jnp.ones((BATCH,)),
+    )  # fmt: skip
+    np.testing.assert_allclose(batch["noise"] - actions, velocity, rtol=1e-4, atol=1e-5)
+
+
+def test_compute_loss_and_grad_finite(params, batch):
+    actions = jnp.asarray(np.random.default_rng(4).normal(size=batch["noise"].shape), jnp.float32)
+
+    def loss(p):
+        return models.compute_loss(
+            CONFIG, p, batch["image_tokens"], batch["image_mask"], None, batch["text_tokens"],
+            batch["text_mask"], actions, jax.random.key(5), noise=batch["noise"],
+            time=jnp.array([0.3, 0.8]),
+        ).mean()  # fmt: skip
+
+    value, grads = jax.jit(jax.value_and_grad(loss))(params)
+    assert np.isfinite(value)
+    assert all(np.isfinite(g).all() for g in jax.tree.leaves(grads))
+    assert float(jnp.abs(grads["action_out_proj"]["kernel"]).sum()) > 0
+
+
+def test_sample_actions_compiles_once_per_token_length(params, batch):
+    config = CONFIG.replace(name="tiny-trace-count")  # a fresh static config: a fresh cache
+    before = pi05.TRACES["sample_actions"]
+    sample = functools.partial(_sample, params, config=config)
+    sample(batch)
+    changed = dict(batch, image_tokens=batch["image_tokens"] + 1.0, noise=batch["noise"] * 2)
+    sample(changed)
+    assert pi05.TRACES["sample_actions"] - before == 1
+    shorter = dict(
+        batch, image_tokens=batch["image_tokens"][:, :40], image_mask=batch["image_mask"][:, :40]
+    )
+    sample(shorter)
+    sample(dict(shorter, image_tokens=shorter["image_tokens"] * 0.5))
+    assert pi05.TRACES["sample_actions"] - before == 2
+
+
+def test_input_errors_name_the_argument(params, batch):
+    with pytest.raises(ValueError, match="image_mask"):
+        _sample(params, dict(batch, image_mask=batch["image_mask"][:, :5]))
+    with pytest.raises(ValueError, match="state"):
+        _sample(params, batch, state=jnp.zeros((BATCH, 8)))
+    with pytest.raises(ValueError, match="attention_layers"):
+        _sample(params, batch, attention_layers=(5,))
