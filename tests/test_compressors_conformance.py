@@ -83,7 +83,7 @@ def assert_trees_close(actual, expected, what: str):
             np.testing.assert_array_equal(a, e, err_msg=key)
 
 
-def check_reduced(compressor: compressors.Compressor, frame, reduced) -> None:
+def check_reduced(compressor: compressors.Compressor, frame, reduced, atol: float = 1e-5) -> None:
     """The `Reduced` invariants of ``compressor.kind`` (see the module docstring)."""
     tokens = np.asarray(reduced.tokens)
     mask = np.asarray(reduced.mask)
@@ -105,7 +105,7 @@ def check_reduced(compressor: compressors.Compressor, frame, reduced) -> None:
     if compressor.kind == compressors.DROP:
         assert set(np.unique(assignment[~mask])) <= {compressors.DROPPED}
         np.testing.assert_array_equal(sizes[mask], 1)
-        np.testing.assert_array_equal(tokens[mask], inputs[mask].astype(np.float32))
+        np.testing.assert_allclose(tokens[mask], inputs[mask], rtol=0, atol=0)
         return
     for start, stop in zip(offsets[:-1], offsets[1:]):
         view_assignment = assignment[start:stop]
@@ -115,7 +115,7 @@ def check_reduced(compressor: compressors.Compressor, frame, reduced) -> None:
     np.testing.assert_array_equal(np.bincount(assignment, minlength=NUM), sizes)
     for slot in np.flatnonzero(mask):
         expected = inputs[assignment == slot].mean(axis=0)
-        np.testing.assert_allclose(tokens[slot], expected, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(tokens[slot], expected, rtol=atol, atol=atol)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -230,14 +230,20 @@ def test_compact_never_drops_a_valid_token(name):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_wrist_view_without_depth(name):
-    """The wrist view may come without depth (``depth_shape=None``, ``Frame.depth[1] = None``)."""
+def test_bfloat16_tokens_and_a_wrist_view_without_depth(name):
+    """The other input variant in one compile: bfloat16 tokens (pi0.5 computes in bf16) keep their
+    dtype in `Reduced`, and the wrist view may come without depth (``Frame.depth[1] = None``)."""
     views = (VIEWS[0], dataclasses.replace(VIEWS[1], depth_shape=None))
     compressor = compressors.get(name, views=views)
     frames = fakes.fake_episode(views, 6, seed=3)
     assert frames[0].depth[1] is None
     step = jax.jit(compressor.step, compiler_options=FAST_COMPILE)
+    expected_state = jax.eval_shape(compressor.init)
     state = compressor.init()
     for frame in frames:
+        frame = frame.replace(tokens=tuple(t.astype(jax.numpy.bfloat16) for t in frame.tokens))
         reduced, state = step(state, frame)
-        check_reduced(compressor, frame, reduced)
+        assert reduced.tokens.dtype == jax.numpy.bfloat16
+        check_state(expected_state, state)
+        as_float32 = reduced.replace(tokens=reduced.tokens.astype(np.float32))
+        check_reduced(compressor, frame, as_float32, atol=2e-2)
