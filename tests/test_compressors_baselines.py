@@ -347,6 +347,34 @@ def test_pool_pools_the_least_varying_blocks_first():
     assert int(reduced.num_tokens) == 4
 
 
+def pool_reference(tokens: np.ndarray, grid: tuple[int, int], retention: float) -> np.ndarray:
+    """NumPy 2×2 pooling of the least-varying blocks: the assignment (patch → block corner)."""
+    rows, cols = grid
+    keep = compressors.kept_count(rows * cols, retention)
+    blocks = [
+        [r * cols + c, r * cols + c + 1, (r + 1) * cols + c, (r + 1) * cols + c + 1]
+        for r in range(0, rows - 1, 2)
+        for c in range(0, cols - 1, 2)
+    ]
+    count = min(len(blocks), (rows * cols - keep) // 3)
+    x = tokens.astype(np.float64)
+    spread = [((x[b] - x[b].mean(axis=0)) ** 2).sum() / 4 for b in blocks]
+    assignment = np.arange(rows * cols)
+    for index in np.argsort(spread, kind="stable")[:count]:
+        assignment[blocks[index]] = blocks[index][0]
+    return assignment
+
+
+@pytest.mark.parametrize(("grid", "retention"), [((4, 4), 0.6), ((6, 8), 0.45), ((5, 7), 0.3)])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_pool_matches_numpy_reference(grid, retention, seed):
+    views = (ViewSpec("base_0_rgb", "primary", grid, 8, (grid[0] * 2, grid[1] * 2)),)
+    compressor = compressors.get("pool2x2", views=views, retention=retention)
+    tokens = random_tokens(views, seed)
+    reduced, _ = jit_step(compressor)(compressor.init(), frame_with_tokens(views, tokens))
+    np.testing.assert_array_equal(reduced.assignment, pool_reference(tokens[0], grid, retention))
+
+
 def test_pool_odd_grid_leaves_the_last_row_and_column():
     views = (ViewSpec("base_0_rgb", "primary", (5, 5), 4, (10, 10)),)
     compressor = compressors.get("pool2x2", views=views, retention=0.2)
