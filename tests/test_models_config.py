@@ -57,3 +57,32 @@ def test_experts_must_share_attention_shape():
     )
     with pytest.raises(ValueError, match="num_heads"):
         config.replace(action_expert=bad)
+
+
+def test_pi05_traces_end_to_end_abstractly():
+    """encode_images and sample_actions (plain, FastV) trace at full size, nothing allocated."""
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    config = models.get_config("pi05_libero")
+    key = jax.random.key(0)
+    params = jax.eval_shape(functools.partial(models.init_params, config), key)
+    params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)
+    images = {name: jax.ShapeDtypeStruct((1, 224, 224, 3), jnp.uint8) for name in config.cameras}
+    tokens = jax.eval_shape(functools.partial(models.encode_images, config), params, images)
+    assert [t.shape for t in tokens] == [(1, 256, 2048)] * 3
+    assert tokens[0].dtype == jnp.bfloat16
+    spec = jax.ShapeDtypeStruct
+    args = (
+        spec((1, 300, 2048), jnp.bfloat16), spec((1, 300), jnp.bool_), spec((1, 300), jnp.int32),
+        spec((1, 200), jnp.int32), spec((1, 200), jnp.bool_), key,
+    )  # fmt: skip
+    sample = functools.partial(models.sample_actions, config)
+    actions, attention = jax.eval_shape(sample, params, *args)
+    assert actions.shape == (1, 10, 32) and attention.shape == (1, 300)
+    pruned = jax.eval_shape(
+        functools.partial(sample, prune=models.FastVPrune(layer=2, keep=150)), params, *args
+    )
+    assert pruned[2].shape == (1, 300)
