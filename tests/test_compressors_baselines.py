@@ -18,6 +18,7 @@ import functools
 import importlib.util
 import pathlib
 
+import chex
 import fakes
 import jax
 import jax.numpy as jnp
@@ -29,7 +30,7 @@ from hypothesis import strategies as st
 from depthcache_jax import compressors
 from depthcache_jax.compressors import fastv, pool, random_drop, tome_uniform
 from depthcache_jax.config import ABLATIONS, DepthCacheConfig, ViewSpec
-from depthcache_jax.types import Frame
+from depthcache_jax.types import Frame, check_state
 
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 REQUIRED = (
@@ -310,6 +311,30 @@ def test_random_drop_per_robot_seeds_under_vmap():
     reduced, _ = jax.jit(jax.vmap(functools.partial(random_drop.step, config)))(states, frames)
     masks = np.asarray(reduced.mask)
     assert len({m.tobytes() for m in masks}) == 3
+
+
+def test_random_drop_takes_a_per_episode_key_and_others_ignore_it():
+    views = fakes.small_views()
+    compressor = compressors.get("random", views=views)
+    frame = fakes.fake_frame(views, np.random.default_rng(0))
+    step = jit_step(compressor)
+
+    def mask(state):
+        return np.asarray(step(state, frame)[0].mask)
+
+    typed = jax.random.key(11)
+    raw = jax.random.key_data(typed)
+    np.testing.assert_array_equal(mask(compressor.init(key=typed)), mask(compressor.init(key=raw)))
+    assert not np.array_equal(
+        mask(compressor.init(key=jax.random.key(1))), mask(compressor.init(key=jax.random.key(2)))
+    )
+    np.testing.assert_array_equal(mask(compressor.init()), mask(compressor.init(key=None)))
+    batch = jax.vmap(lambda k: compressor.init(key=k))(jax.random.split(jax.random.key(0), 3))
+    check_state(jax.eval_shape(compressor.init), jax.tree.map(lambda x: x[0], batch))
+    for name in ("identity", "tome_uniform", "pool2x2", "fastv", "depthcache"):
+        other = compressors.get(name, views=views)
+        assert not other.randomized
+        chex.assert_trees_all_equal(other.init(key=jax.random.key(3)), other.init())
 
 
 # ---- 2x2 pooling ------------------------------------------------------------------------------------

@@ -63,10 +63,16 @@ class RandomDropState:
     frame: jax.Array
 
 
-def init(config: RandomDropConfig, seed: int | jax.Array | None = None) -> RandomDropState:
-    """Key from ``config.seed`` (or an explicit ``seed``, e.g. one per robot under ``vmap``)."""
-    seed = config.seed if seed is None else seed
-    return RandomDropState(key=jax.random.PRNGKey(seed), frame=jnp.zeros((), jnp.int32))
+def init(
+    config: RandomDropConfig, seed: int | jax.Array | None = None, key: jax.Array | None = None
+) -> RandomDropState:
+    """The key: ``key`` if given (raw ``uint32[2]`` or typed), else ``PRNGKey(seed)``, where ``seed``
+    defaults to ``config.seed``. Pass a per-robot/per-episode key or seed under ``vmap``."""
+    if key is None:
+        key = jax.random.PRNGKey(config.seed if seed is None else seed)
+    elif jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return RandomDropState(key=jnp.asarray(key, jnp.uint32), frame=jnp.zeros((), jnp.int32))
 
 
 def step(

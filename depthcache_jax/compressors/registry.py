@@ -16,6 +16,8 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+import jax
+
 from depthcache_jax import cache
 from depthcache_jax.compressors import fastv, identity, pool, random_drop, tome_uniform
 from depthcache_jax.compressors.common import DROP, KINDS, MERGE, MODEL
@@ -35,6 +37,7 @@ class Compressor:
         token), ``"model"`` (the identity here; the model reduces inside the LLM, e.g. FastV).
       init_fn: the module's ``init(config) -> state``.
       step_fn: the module's ``step(config, state, frame) -> (Reduced, state)``.
+      randomized: whether ``init_fn`` takes a ``key`` (random drop); see `init`.
     """
 
     name: str
@@ -42,6 +45,7 @@ class Compressor:
     kind: str
     init_fn: Callable[[Any], Any]
     step_fn: Callable[[Any, Any, Frame], tuple[Reduced, Any]]
+    randomized: bool = False
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -49,8 +53,17 @@ class Compressor:
                 f"Compressor {self.name!r}: kind must be one of {KINDS}, got {self.kind!r}"
             )
 
-    def init(self) -> Any:
-        """The state before the first frame."""
+    def init(self, key: jax.Array | None = None) -> Any:
+        """The state before the first frame.
+
+        Args:
+          key: optional PRNG key (raw ``uint32[2]`` or typed) for a randomized compressor; a rollout
+            that resets per episode or ``vmap``s over robots should pass its per-episode key, or
+            every episode and robot replays the same random draws (the config's seed). Deterministic
+            compressors ignore it.
+        """
+        if key is not None and self.randomized:
+            return self.init_fn(self.config, key=key)
         return self.init_fn(self.config)
 
     def step(self, state: Any, frame: Frame) -> tuple[Reduced, Any]:
@@ -147,7 +160,12 @@ register(
 register(
     "random",
     lambda: Compressor(
-        "random", random_drop.RandomDropConfig(), DROP, random_drop.init, random_drop.step
+        "random",
+        random_drop.RandomDropConfig(),
+        DROP,
+        random_drop.init,
+        random_drop.step,
+        randomized=True,
     ),
 )
 register(
