@@ -105,7 +105,7 @@ def test_get_applies_overrides_and_rejects_unknown_ones():
 def test_equal_compressors_share_a_jit_cache_as_static_arguments():
     traces = []
 
-    @functools.partial(jax.jit, static_argnums=0)
+    @functools.partial(jax.jit, static_argnums=0, compiler_options=FAST_COMPILE)
     def run(compressor, state, frame):
         traces.append(compressor.name)
         return compressor.step(state, frame)
@@ -308,7 +308,8 @@ def test_random_drop_per_robot_seeds_under_vmap():
     states = jax.vmap(lambda seed: random_drop.init(config, seed))(jnp.arange(3))
     frame = fakes.fake_frame(views, np.random.default_rng(0))
     frames = fakes.stack([frame] * 3)
-    reduced, _ = jax.jit(jax.vmap(functools.partial(random_drop.step, config)))(states, frames)
+    batched = jax.vmap(functools.partial(random_drop.step, config))
+    reduced, _ = jax.jit(batched, compiler_options=FAST_COMPILE)(states, frames)
     masks = np.asarray(reduced.mask)
     assert len({m.tobytes() for m in masks}) == 3
 
