@@ -197,17 +197,14 @@ def test_fastv_keeps_top_k_and_full_keep_is_identity(params, batch):
         CONFIG, params, batch["image_tokens"], np.asarray(batch["image_mask"]),
         batch["text_tokens"], np.asarray(batch["text_mask"]), positions,
     )  # fmt: skip
-    pruned_actions, pruned_attention, kept = _sample(
-        params, batch, prune=models.FastVPrune(layer=1, keep=keep)
+    pruned_actions, after_cut, kept = _sample(
+        params, batch, prune=models.FastVPrune(layer=1, keep=keep), attention_layers=(1,)
     )
     for b in range(BATCH):
         scores = np.where(np.asarray(batch["image_mask"][b]), reference[0, b], -np.inf)
         expected = np.zeros(3 * N, bool)
         expected[np.argsort(-scores, kind="stable")[:keep]] = True
         np.testing.assert_array_equal(kept[b], expected)
-    _, after_cut, _ = _sample(
-        params, batch, prune=models.FastVPrune(layer=1, keep=keep), attention_layers=(1,)
-    )
     np.testing.assert_array_equal(after_cut[~np.asarray(kept)], 0.0)  # pruned: no attention
     assert (after_cut[np.asarray(kept)] > 0).all()
     assert np.isfinite(pruned_actions).all()

@@ -526,6 +526,7 @@ def sample_actions(
 # ---- training -----------------------------------------------------------------------------------
 
 
+@functools.partial(jax.jit, static_argnames="config")
 def joint_velocity(
     config: ModelConfig,
     params: Mapping,
@@ -543,7 +544,7 @@ def joint_velocity(
 
     Both experts run together in every layer with the block-causal mask (prefix ↔ prefix, suffix →
     prefix and suffix ↔ suffix); it equals one suffix pass of `sample_actions` over the cache.
-    ``time`` is ``[B]``.
+    ``time`` is ``[B]``. Jitted (``config`` static).
     """
     dtype = _dtype(config)
     _check_inputs(
