@@ -268,3 +268,13 @@ def test_input_errors_name_the_argument(params, batch):
         _sample(params, batch, state=jnp.zeros((BATCH, 8)))
     with pytest.raises(ValueError, match="attention_layers"):
         _sample(params, batch, attention_layers=(5,))
+
+
+def test_bfloat16_compute_matches_float32(params, batch):
+    """The pi05 dtype policy (bf16 compute, fp32 softmax/norms) on the tiny config."""
+    actions, attention = _sample(params, batch)
+    bf16 = jax.tree.map(lambda x: x.astype(jnp.bfloat16), params)
+    actions_bf16, attention_bf16 = _sample(bf16, batch, config=CONFIG.replace(dtype="bfloat16"))
+    assert actions_bf16.dtype == attention_bf16.dtype == jnp.float32
+    np.testing.assert_allclose(actions_bf16, actions, atol=0.1)
+    np.testing.assert_allclose(attention_bf16, attention, atol=2e-3)
