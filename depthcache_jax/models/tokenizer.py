@@ -81,6 +81,7 @@ class SentencePieceTokenizer:
         self.vocab_size = self._model.get_piece_size()
 
     def encode(self, text, state=None, max_len=-1):
+        """See `Tokenizer.encode` (BOS + SentencePiece ids of the pi0.5 prompt)."""
         prompt, newline = format_prompt(text, state)
         tokens = [self._model.bos_id(), *self._model.encode(prompt)]
         if newline:
@@ -128,6 +129,7 @@ class BuiltinTokenizer:
         return [self.ids.get(piece, self.unk_id) for piece in _PATTERN.findall(text.lower())]
 
     def encode(self, text, state=None, max_len=-1):
+        """See `Tokenizer.encode` (BOS + word ids of the pi0.5 prompt)."""
         prompt, newline = format_prompt(text, state)
         tokens = [self.bos_id, *self.words(prompt)] + (self.words("\n") if newline else [])
         return pad_tokens(tokens, self.max_len if max_len == -1 else max_len)
