@@ -219,14 +219,18 @@ def test_fastv_keeps_top_k_and_full_keep_is_identity(params, batch):
 
 
 def test_cached_sampling_matches_joint_pass(params, batch):
-    """One Euler step over the KV cache equals openpi's joint prefix+suffix (training) pass."""
+    """One Euler step over the KV cache equals openpi's joint prefix+suffix (training) pass, with
+    and without proportional attention (the log-size bias reaches the suffix queries too)."""
     one_step = CONFIG.replace(num_steps=1)
-    actions, _ = _sample(params, batch, config=one_step)
-    velocity = pi05.joint_velocity(
-        CONFIG, params, batch["image_tokens"], batch["image_mask"], None, batch["text_tokens"],
-        batch["text_mask"], batch["noise"], jnp.ones((BATCH,)),
-    )  # fmt: skip
-    np.testing.assert_allclose(batch["noise"] - actions, velocity, rtol=1e-4, atol=1e-5)
+    sizes = jnp.asarray(np.random.default_rng(7).integers(1, 5, batch["image_mask"].shape))
+    for image_sizes in (None, sizes):
+        actions, _ = _sample(params, batch, config=one_step, image_sizes=image_sizes)
+        velocity = pi05.joint_velocity(
+            CONFIG, params, batch["image_tokens"], batch["image_mask"], None,
+            batch["text_tokens"], batch["text_mask"], batch["noise"], jnp.ones((BATCH,)),
+            image_sizes=image_sizes,
+        )  # fmt: skip
+        np.testing.assert_allclose(batch["noise"] - actions, velocity, rtol=1e-4, atol=1e-5)
 
 
 def test_compute_loss_and_grad_finite(params, batch):
