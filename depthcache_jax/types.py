@@ -67,11 +67,13 @@ class Reduced:
       mask: ``[N]`` bool, valid output tokens.
       positions: ``[N]`` int32, original raster index (within the concatenated views) of each token's
         representative patch (for slot-indexed outputs simply ``arange(N)``).
-      sizes: ``[N]`` int32, how many patches each valid token stands for (0 in invalid slots); the
-        valid sizes of a view sum to its patch count.
+      sizes: ``[N]`` int32, how many patches each valid token stands for (0 in invalid slots). For
+        merging compressors (DepthCache, ToMe, pooling) the valid sizes of a view sum to its patch
+        count; a dropping compressor (random drop) leaves dropped patches unrepresented.
       num_tokens: int32 scalar, ``mask.sum()``.
       assignment: ``[N]`` int32, for each input patch the slot of the output token it belongs to
-        (the merge topology, for visualisation and checks).
+        (the merge topology, for visualisation and checks); -1 for a patch a dropping compressor
+        removed.
     """
 
     tokens: jax.Array
@@ -167,7 +169,11 @@ def check_array(field: str, value: Any, shape: tuple[int, ...] | None, kind: str
 
 
 def check_frame(cfg: DepthCacheConfig, frame: Frame, action_dim: int | None = None) -> None:
-    """Checks a `Frame` against ``cfg`` at trace time; errors name the field and both shapes."""
+    """Checks a `Frame` against ``cfg`` at trace time; errors name the field and both shapes.
+
+    Reads only ``cfg.views``, ``cfg.num_tokens`` and (when ``action_dim`` is None)
+    ``cfg.actions.action_dim``, so any compressor config with those fields can use it.
+    """
     if not isinstance(frame, Frame):
         raise TypeError(f"frame: expected a depthcache_jax.Frame, got {type(frame).__name__}")
     views = cfg.views
