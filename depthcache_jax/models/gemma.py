@@ -270,8 +270,8 @@ class Embedder(nn.Module):
 class Gemma(nn.Module):
     """The ``llm`` module: embedder, ``depth`` stacked layers and the per-expert final norms.
 
-    ``depth`` may be less than the config's to run a slice of the stacked layers (FastV's split
-    scan): apply it with ``params["layers"]`` sliced on the leading axis.
+    ``layers`` is an ``nn.scan`` over `Block` (params stacked on a leading ``depth`` axis, as
+    openpi's tree). FastV's split runs `Block` itself over index ranges (see ``pi05._run_layers``).
     """
 
     config: ModelConfig

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from depthcache_jax.models.config import ModelConfig
-from depthcache_jax.models.gemma import Gemma
+from depthcache_jax.models.gemma import Block, Gemma
 from depthcache_jax.models.siglip import Siglip, check_images
 
 # Python-level trace counter (diagnostics and the "compiles once per token length" test): each
@@ -294,27 +294,34 @@ def _attention_layers(config: ModelConfig, layers: Sequence[int] | None) -> tupl
     return layers
 
 
-def _slice_layers(llm_params: Mapping, start: int, stop: int) -> dict:
-    sliced = dict(llm_params)
-    sliced["layers"] = jax.tree.map(lambda p: p[start:stop], llm_params["layers"])
-    return sliced
-
-
 def _run_layers(config, llm_params, start, stop, xs, positions, mask, bias, cond, weight, cache):
-    """Layers ``start .. stop-1`` of the stacked params, as one scan."""
-    if (start, stop) != (0, config.depth):
-        llm_params = _slice_layers(llm_params, start, stop)
-    return _llm(config, stop - start).apply(
-        {"params": llm_params},
-        xs,
-        positions,
-        mask,
-        bias,
-        cond,
-        weight,
-        cache,
-        method=Gemma.run_layers,
+    """Layers ``start .. stop-1`` of the stacked params, as one scan.
+
+    The whole stack runs through the linen ``nn.scan`` of `Gemma`. A part of it (FastV's two
+    segments) scans over layer indices and reads each layer's weights with a dynamic index into the
+    full stacked params: slicing ``params[start:stop]`` instead would copy the layers' weights
+    (≈3.6 GB in bf16 for Gemma-2B layers 2..17) on every call.
+    """
+    if (start, stop) == (0, config.depth):
+        return _llm(config).apply(
+            {"params": llm_params}, xs, positions, mask, bias, cond, weight, cache,
+            method=Gemma.run_layers,
+        )  # fmt: skip
+    block = Block(
+        (config.prefix_expert, config.action_expert), _dtype(config), config.rope_max_wavelength
     )
+    stacked = llm_params["layers"]
+
+    def body(carry, inputs):
+        layer, layer_cache = inputs
+        layer_params = jax.tree.map(
+            lambda p: jax.lax.dynamic_index_in_dim(p, layer, keepdims=False), stacked
+        )
+        return block.apply(
+            {"params": layer_params}, carry, positions, mask, bias, cond, weight, layer_cache
+        )
+
+    return jax.lax.scan(body, xs, (jnp.arange(start, stop), cache))
 
 
 def posemb_sincos(time: jax.Array, width: int, min_period: float, max_period: float) -> jax.Array:
