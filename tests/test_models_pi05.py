@@ -6,6 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from models_reference import prefix_attention, random_params
 
 from depthcache_jax import models
@@ -282,3 +285,43 @@ def test_bfloat16_compute_matches_float32(params, batch):
     assert actions_bf16.dtype == attention_bf16.dtype == jnp.float32
     np.testing.assert_allclose(actions_bf16, actions, atol=0.1)
     np.testing.assert_allclose(attention_bf16, attention, atol=2e-3)
+
+
+def _positions_reference(image_mask, text_mask, image_positions):
+    """The position rules as a plain loop over one example."""
+    if image_positions is None:
+        valid = list(image_mask) + list(text_mask)
+        positions, count = [], 0
+        for v in valid:
+            count += int(v)
+            positions.append(count - 1)
+        return positions, count
+    valid_ids = [int(p) for p, m in zip(image_positions, image_mask) if m]
+    last = max(valid_ids, default=-1)
+    positions = [int(p) for p in image_positions]
+    for v in text_mask:
+        last += int(v)
+        positions.append(last)
+    valid = list(image_mask) + list(text_mask)
+    offset = max((p for p, v in zip(positions, valid) if v), default=-1) + 1
+    return positions, offset
+
+
+@given(
+    image_mask=arrays(np.bool_, (2, 6)),
+    text_mask=arrays(np.bool_, (2, 4)),
+    ids=arrays(np.int32, (2, 6), elements=st.integers(0, 40)),
+    explicit=st.booleans(),
+)
+def test_prefix_positions_match_loop_reference(image_mask, text_mask, ids, explicit):
+    image_positions = ids if explicit else None
+    positions, offset = models.prefix_positions(
+        jnp.asarray(image_mask), jnp.asarray(text_mask), None if not explicit else jnp.asarray(ids)
+    )
+    for b in range(2):
+        expected, expected_offset = _positions_reference(
+            image_mask[b], text_mask[b], None if image_positions is None else ids[b]
+        )
+        valid = np.concatenate([image_mask[b], text_mask[b]])
+        np.testing.assert_array_equal(np.asarray(positions[b])[valid], np.asarray(expected)[valid])
+        assert int(offset[b]) == expected_offset
