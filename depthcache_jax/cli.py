@@ -1,5 +1,15 @@
 """The main job: ``python -m depthcache_jax`` (or the ``depthcache-jax`` console script).
 
+By default it runs the closed loop on CPU: a few episodes of the MJX tabletop task with the small
+pi0.5-style policy, once per compressor (default: ``identity``, i.e. uncompressed, and
+``depthcache``), through the bucketed deployment loop (`depthcache_jax.deploy`: the model really
+runs on the compacted tokens). It shows a progress bar, prints a table (tokens per call, retention
+ρ, latency per call, model and compressor time, success, compiles, padding waste) and writes under
+``--out`` (default ``out/``) an animated GIF of the first DepthCache episode with the token map
+overlaid, the token map of one frame (PNG), tokens over time (PNG) and ``summary.json``. With no
+trained checkpoint (``checkpoints/policy_small_<task>``, see ``experiments/train_policy.py``) the
+policy has random weights and the job says so: success is then meaningless.
+
 ``--synthetic`` runs the DepthCache compressor alone over the synthetic moving tabletop scene
 (`depthcache_jax.synthetic`) on CPU: a progress bar, a per-step table (tokens, retention ρ,
 compressor ms/step, phase, wrist mode, restores, re-initializations), a summary, and under
@@ -7,6 +17,8 @@ compressor ms/step, phase, wrist mode, restores, re-initializations), a summary,
 token map and ``summary.json``.
 
 Example:
+  python -m depthcache_jax                                   # closed loop, 2 episodes each
+  python -m depthcache_jax --episodes 1 --compressors depthcache,tome_uniform
   python -m depthcache_jax --synthetic --steps 60
   python -m depthcache_jax --synthetic --grid 4 --resolution 16 --token-dim 8 --steps 12 --out /tmp/o
 """
@@ -34,13 +46,31 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="compressor alone over the synthetic moving tabletop scene (no model, no simulator)",
     )
-    parser.add_argument("--steps", type=int, default=60, help="control steps per episode")
+    loop = parser.add_argument_group("closed loop (default mode)")
+    loop.add_argument("--task", default="pick_place", help="sim task (pick_place, stack, ...)")
+    loop.add_argument("--episodes", type=int, default=2, help="episodes per compressor")
+    loop.add_argument(
+        "--compressors",
+        default="identity,depthcache",
+        help="comma-separated registry names (compressors.names())",
+    )
+    loop.add_argument(
+        "--model", default="policy_small", choices=("policy_small", "tiny"), help="policy config"
+    )
+    loop.add_argument("--checkpoint", default=None, help="params dir (default: checkpoints/...)")
+    loop.add_argument("--execute", type=int, default=5, help="actions executed per model call")
+    loop.add_argument("--max-steps", type=int, default=None, help="control steps per episode")
+    loop.add_argument(
+        "--sim-resolution", type=int, default=None, help="render size (default: the model's)"
+    )
+    synthetic = parser.add_argument_group("--synthetic mode")
+    parser.add_argument("--steps", type=int, default=60, help="(--synthetic) steps per episode")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="out", help="output directory (created)")
-    parser.add_argument("--grid", type=int, default=16, help="patch grid per view (grid x grid)")
-    parser.add_argument("--resolution", type=int, default=224, help="depth/image resolution")
-    parser.add_argument("--token-dim", type=int, default=2048, help="token width D")
-    parser.add_argument("--every", type=int, default=5, help="print every k-th step in the table")
+    synthetic.add_argument("--grid", type=int, default=16, help="patch grid per view (grid x grid)")
+    synthetic.add_argument("--resolution", type=int, default=224, help="depth/image resolution")
+    synthetic.add_argument("--token-dim", type=int, default=2048, help="token width D")
+    parser.add_argument("--every", type=int, default=5, help="(--synthetic) print every k-th step")
     parser.add_argument("--no-video", action="store_true", help="skip the animated GIF")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -237,12 +267,242 @@ def run_synthetic(args: argparse.Namespace) -> dict:
     return summary
 
 
+def _policy(args):
+    """``(model config, params, note)``: the trained checkpoint when there is one, else random."""
+    import pathlib
+
+    import jax
+
+    from depthcache_jax import models
+
+    if args.model == "policy_small":
+        try:
+            from configs import policy_small
+        except ImportError:  # run from outside the repository: same layout, built here
+            policy_small = None
+        if policy_small is not None:
+            model = policy_small.get_config()
+        else:
+            from depthcache_jax.models.config import GemmaConfig, SiglipConfig, tiny_config
+
+            model = tiny_config().replace(
+                name="policy_small",
+                vision=SiglipConfig(
+                    width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=12, image_size=96
+                ),
+                prefix_expert=GemmaConfig(
+                    width=128, depth=4, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=32
+                ),
+                action_expert=GemmaConfig(
+                    width=64, depth=4, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32
+                ),
+                cameras=("base_0_rgb", "left_wrist_0_rgb"),
+                action_horizon=10,
+                max_token_len=32,
+            )
+    else:
+        from depthcache_jax.models.config import tiny_config
+
+        model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
+    path = pathlib.Path(args.checkpoint or f"checkpoints/{model.name}_{args.task}")
+    if (path / "params").is_dir() or (args.checkpoint and path.is_dir()):
+        params = models.load_openpi_params(path, model)
+        return model, params, f"trained checkpoint {path}"
+    params = models.init_params(model, jax.random.key(args.seed))
+    note = (
+        f"RANDOM WEIGHTS: no trained checkpoint at {path} (train one with "
+        "experiments/train_policy.py); success rates below are meaningless"
+    )
+    return model, params, note
+
+
+def run_closed_loop(args: argparse.Namespace) -> dict:
+    """The closed loop per compressor through the deployment loop; table, figures, summary."""
+    import jax
+    from tqdm.auto import tqdm
+
+    from depthcache_jax import compressors, deploy, rollout, viz
+
+    model, params, note = _policy(args)
+    names = [n.strip() for n in args.compressors.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(compressors.names()))
+    if unknown:
+        raise SystemExit(f"unknown compressor(s) {unknown}; known: {compressors.names()}")
+    base = rollout.make_loop_config(
+        args.task,
+        model,
+        "identity",
+        resolution=args.sim_resolution,
+        max_steps=args.max_steps,
+        execute=args.execute,
+    )
+    total = base.num_tokens
+    print(
+        f"Closed loop: task {args.task!r} ({base.task.instruction!r}), policy {model.name} "
+        f"({len(model.cameras)} cameras x {total // len(model.cameras)} tokens, width "
+        f"{model.width}), {args.episodes} episode(s) of <= {base.calls_per_episode} calls x "
+        f"{args.execute} actions per compressor, device {jax.devices()[0].device_kind}"
+    )
+    print(f"policy: {note}")
+    text = rollout.instruction_tokens(base)
+    results, rows, counts_by_name = {}, [], {}
+    video = None
+    for name in names:
+        cfg = rollout.make_loop_config(
+            base.task, model, name, execute=args.execute, num_calls=base.calls_per_episode
+        )
+        frames = []
+        capture = video is None and cfg.compressor.kind != compressors.MODEL and name != "identity"
+        calls = args.episodes * cfg.calls_per_episode
+        bar = tqdm(total=calls, desc=name, disable=args.no_progress, file=sys.stderr)
+
+        def on_call(index, record, extras, bar=bar, capture=capture, frames=frames):
+            bar.update(1)
+            bar.set_postfix(tokens=int(record.num_tokens), episode=int(record.episode))
+            if capture and int(record.episode) == 0:
+                frames.append(jax.device_get(extras) | {"tokens": int(record.num_tokens)})
+
+        records, stats = deploy.run_deployment(
+            cfg,
+            params,
+            text,
+            jax.random.key(args.seed),
+            num_calls=calls,
+            on_call=on_call,
+            until_episodes=args.episodes,
+        )
+        bar.close()
+        if capture and frames:
+            video = (name, cfg, frames)
+        summary = stats.summary()
+        success = [bool(r.success) for r in records if bool(r.done)]
+        counts = [int(r.num_tokens) for r in records]
+        counts_by_name[name] = counts
+        summary.update(
+            compressor=name,
+            episodes=len(success),
+            successes=int(sum(success)),
+            success_rate=float(sum(success) / max(len(success), 1)),
+            tokens_model_mean=float(np.mean(counts)),
+            retention_rho=float(np.mean(counts) / total),
+            tokens_per_call=counts,
+        )
+        results[name] = summary
+        rows.append(
+            {
+                "name": name,
+                "tokens": f"{summary['tokens_model_mean']:.1f}",
+                "rho": f"{summary['retention_rho']:.3f}",
+                "call": f"{summary['call_ms_median']:.1f}",
+                "model": f"{summary['model_ms_median']:.1f}",
+                "compress": f"{summary['compress_ms_median']:.2f}",
+                "read": f"{summary['read_count_ms_median']:.3f}",
+                "success": f"{summary['successes']}/{summary['episodes']}",
+                "buckets": ",".join(map(str, summary["buckets_used"])),
+                "compiles": summary["model_compiles"],
+                "waste": f"{summary['padding_waste']:.3f}",
+            }
+        )
+    print(
+        format_table(
+            rows,
+            [
+                ("name", "compressor"),
+                ("tokens", "tokens/call"),
+                ("rho", "rho"),
+                ("call", "ms/call"),
+                ("model", "model ms"),
+                ("compress", "compressor ms"),
+                ("read", "count read ms"),
+                ("success", "success"),
+                ("buckets", "buckets"),
+                ("compiles", "model compiles"),
+                ("waste", "padding waste"),
+            ],
+        )
+    )
+    print(
+        "ms are medians over calls after the first (render + encode + compressor + model + "
+        "physics); 'model ms' = compact + sample_actions on the chosen bucket."
+    )
+    if "identity" in results:
+        reference = results["identity"]["model_ms_median"]
+        for name, summary in results.items():
+            if name != "identity":
+                print(
+                    f"model speedup {name} vs identity: {reference / summary['model_ms_median']:.2f}x"
+                )
+    if note.startswith("RANDOM"):
+        print("NOTE: " + note)
+
+    os.makedirs(args.out, exist_ok=True)
+    paths = {
+        "tokens_over_time": viz.save_tokens_over_time(
+            os.path.join(args.out, "tokens_over_time.png"),
+            counts_by_name,
+            total=total,
+            title="Image tokens per model call (episodes back to back)",
+        )
+    }
+    if video is not None:
+        name, cfg, frames = video
+        views = cfg.compressor.config
+        state_of = lambda f: (
+            f["compressor_state"] if hasattr(f["compressor_state"], "region") else None
+        )
+        middle = frames[len(frames) // 2]
+        paths["token_map"] = viz.save_token_map(
+            os.path.join(args.out, "token_map.png"),
+            views,
+            middle["rgb"],
+            middle["reduced"],
+            state_of(middle),
+            title=f"{name}: {middle['tokens']}/{total} tokens",
+        )
+        if not args.no_video:
+            paths["video"] = viz.save_token_map_animation(
+                os.path.join(args.out, "episode.gif"),
+                views,
+                [f["rgb"] for f in frames],
+                [f["reduced"] for f in frames],
+                [state_of(f) for f in frames],
+                titles=[
+                    f"{name} call {i}: {f['tokens']}/{total} tokens" for i, f in enumerate(frames)
+                ],
+            )
+    summary = {
+        "mode": "closed_loop",
+        "task": args.task,
+        "policy": model.name,
+        "weights": note,
+        "device": jax.devices()[0].device_kind,
+        "backend": jax.default_backend(),
+        "num_tokens_total": total,
+        "execute": args.execute,
+        "seed": args.seed,
+        "compressors": results,
+        "files": paths,
+    }
+    with open(os.path.join(args.out, "summary.json"), "w") as handle:
+        json.dump(summary, handle, indent=2)
+    print("wrote " + ", ".join(paths.values()) + f", {os.path.join(args.out, 'summary.json')}")
+    return summary
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m depthcache_jax``; returns the process exit code."""
     args = build_parser().parse_args(argv)
-    if args.steps < 1:
-        raise SystemExit("--steps must be >= 1")
-    run_synthetic(args)
+    # MJX arms on XLA:CPU: the fusion emitters make the hinge chain pathologically slow (see
+    # shared mjx-notes). XLA reads the flags when the backend starts, i.e. at the first computation.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_use_fusion_emitters=false").strip()
+    if args.steps < 1 or args.episodes < 1:
+        raise SystemExit("--steps and --episodes must be >= 1")
+    if args.synthetic:
+        run_synthetic(args)
+    else:
+        run_closed_loop(args)
     return 0
 
 

@@ -175,7 +175,7 @@ def plot_token_map(
       images: one image per view (RGB ``[H, W, 3]`` or depth ``[H, W]``).
       reduced: the step's `Reduced` (its ``assignment`` and ``mask`` are used).
       state: the `CacheState` after the step (``protected`` and ``region``), or ``None`` (then only
-        the groups are drawn; e.g. for a baseline compressor).
+        the groups are drawn; e.g. for a baseline compressor). Nothing is tinted during warmup.
       title: figure title.
       fill_groups: colour every merged group too (auxiliary views always are).
       fig: draw into this figure (cleared) instead of a new one.
@@ -193,7 +193,9 @@ def plot_token_map(
         offset = cfg.view_offsets[index]
         kept = int(mask[offset : offset + view.num_patches].sum())
         label = f"{view.name}: {kept}/{view.num_patches} tokens"
-        primary = view.role == PRIMARY and state is not None
+        # During warmup the regions and protection do not exist yet (init's placeholders).
+        warming = state is not None and int(np.asarray(getattr(state, "phase", 1))) == 0
+        primary = view.role == PRIMARY and state is not None and not warming
         draw_token_map(
             ax,
             view,

@@ -1,0 +1,310 @@
+"""The deployment loop: Python over model calls, jitted pieces, the model on *compacted* tokens.
+
+`rollout` keeps every buffer at full capacity (N slots with a mask), which is what ``lax.scan`` and
+``vmap`` need, but the language model then does the same work whatever the compressor keeps. Here
+each call reads the valid-token count on the host, picks the smallest static capacity ("bucket")
+``>= count`` (`select_bucket`), gathers the valid tokens into it (`compact`, raster order, position
+ids kept) and runs the model on that shorter sequence. The model compiles once per bucket seen;
+with the default buckets (`make_buckets`: 1/2, 5/8, 3/4, 7/8 and all of N) that is at most five.
+
+The pieces, each jitted once per static config (and bucket): `observe` (render + encode → Frame),
+`compress` (the compressor step), `act_compact` (compact + model), `finish` (execute the first k
+actions in MJX, records, auto-reset). Rendering, physics and the model do not depend on which
+compressor runs (the model only on whether it prunes), so their compiles are shared across
+compressors. The sampling noise is drawn from the same keys as
+`rollout`'s, so on the same inputs both paths give the same actions up to float rounding.
+
+Reported per run (`DeployStats`): compiles per piece and bucket, the cost of reading the count on
+the host, the padding waste Σ(bucket − count)/Σ bucket, and per-call latencies.
+
+Example:
+  >>> records, stats = run_deployment(cfg, params, text, jax.random.key(0))  # doctest: +SKIP
+  >>> stats.summary()["model_compiles"]                                        # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import time
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from depthcache_jax import compressors
+from depthcache_jax.compact import compact, make_buckets, select_bucket
+from depthcache_jax.compressors import MODEL
+from depthcache_jax.rollout import (
+    LoopConfig,
+    LoopState,
+    StepRecord,
+    act,
+    advance,
+    execute_chunk,
+    init_loop,
+    observe_frame,
+)
+from depthcache_jax.types import Reduced
+
+#: Traces per jitted piece (``"act_compact/<bucket>"`` per bucket): each trace is one compile.
+TRACES: collections.Counter[str] = collections.Counter()
+
+
+def sampling_key(loop: LoopState) -> jax.Array:
+    """The model call's noise key (the same rule as `rollout.loop_step`)."""
+    return jax.random.fold_in(jax.random.fold_in(loop.key, 1 << 20), loop.total_calls)
+
+
+def _canonical(cfg: LoopConfig, keep_compressor: bool = False) -> LoopConfig:
+    """``cfg`` with the parts a piece does not read normalised, so runs with different
+    compressors share that piece's compile (rendering and physics do not depend on the
+    compressor; the model only on whether it prunes)."""
+    compressor = cfg.compressor
+    if not keep_compressor:
+        compressor = compressors.get("identity", views=cfg.compressor.views)
+    return dataclasses.replace(cfg, compressor=compressor, num_calls=1)
+
+
+def _model_config(cfg: LoopConfig) -> LoopConfig:
+    return _canonical(cfg, keep_compressor=cfg.compressor.kind == MODEL)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _observe(cfg: LoopConfig, params, loop: LoopState):
+    TRACES["observe"] += 1
+    frame, obs = observe_frame(cfg, params, loop)
+    return frame, obs.rgb, obs.carrying
+
+
+def observe(cfg: LoopConfig, params, loop: LoopState):
+    """Render both cameras and encode them: ``(frame, rgb per camera, carrying)``."""
+    return _observe(_canonical(cfg), params, loop)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def compress(cfg: LoopConfig, compressor_state, frame):
+    """The compressor's step alone (timed separately: the compressor overhead)."""
+    TRACES["compress"] += 1
+    return cfg.compressor.step(compressor_state, frame)
+
+
+def compact_sizes(reduced: Reduced, capacity: int) -> jax.Array:
+    """``[C]`` sizes of the compacted tokens (same gather order as `compact`, when they fit)."""
+    rank = jnp.cumsum(reduced.mask.astype(jnp.int32)) - 1
+    slot = jnp.where(reduced.mask & (rank < capacity), rank, capacity)
+    return jnp.zeros((capacity + 1,), jnp.int32).at[slot].add(reduced.sizes)[:capacity]
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _act_compact(cfg: LoopConfig, params, text, reduced: Reduced, capacity: int, key):
+    TRACES[f"act_compact/{capacity}"] += 1
+    tokens, mask, positions = compact(reduced, capacity)
+    sizes = compact_sizes(reduced, capacity)
+    return act(cfg, params, text, tokens, mask, positions, sizes, key)
+
+
+def act_compact(cfg: LoopConfig, params, text, reduced: Reduced, capacity: int, key):
+    """`compact` into ``capacity`` slots, then the model call (`rollout.act`) on them.
+
+    Returns `rollout.act`'s ``(chunk [H, 7], attention [N], kept [N], num_tokens)``.
+    """
+    return _act_compact(_model_config(cfg), params, text, reduced, int(capacity), key)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _act_masked(cfg: LoopConfig, params, text, reduced: Reduced, key):
+    TRACES["act_masked"] += 1
+    return act(
+        cfg, params, text, reduced.tokens, reduced.mask, reduced.positions, reduced.sizes, key
+    )
+
+
+def act_masked(cfg: LoopConfig, params, text, reduced: Reduced, key):
+    """The fixed-capacity reference: the model on all N slots with the compressor's mask."""
+    return _act_masked(_model_config(cfg), params, text, reduced, key)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _execute(cfg: LoopConfig, env, chunk):
+    TRACES["execute"] += 1
+    return execute_chunk(cfg, env, chunk)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _advance(
+    cfg: LoopConfig, loop, compressor_state, chunk, attention, env, success, kept, count, carrying
+):
+    TRACES["advance"] += 1
+    return advance(
+        cfg, loop, compressor_state, chunk, attention, env, success, kept, count, carrying
+    )
+
+
+def finish(cfg: LoopConfig, loop, compressor_state, chunk, attention, kept, count, carrying):
+    """Execute the first k actions in MJX, write the record, auto-reset when the episode ends."""
+    env, success = _execute(_canonical(cfg), loop.env, chunk)
+    return _advance(
+        _canonical(cfg, keep_compressor=True),
+        loop,
+        compressor_state,
+        chunk,
+        attention,
+        env,
+        success,
+        kept,
+        count,
+        carrying,
+    )
+
+
+@dataclasses.dataclass
+class DeployStats:
+    """Per-call measurements of a deployment run (host-side lists, one entry per call).
+
+    Attributes:
+      counts: valid tokens the compressor produced.
+      buckets: the capacity the model ran on.
+      observe_ms / compress_ms / read_ms / model_ms / physics_ms / total_ms: wall time of render +
+        encode, the compressor step, reading the count on the host (after the compressor finished:
+        the transfer and sync alone), compact + model, MJX + book-keeping, and the whole call.
+      traces: compiles per jitted piece during the run (``TRACES`` difference).
+    """
+
+    counts: list[int] = dataclasses.field(default_factory=list)
+    buckets: list[int] = dataclasses.field(default_factory=list)
+    observe_ms: list[float] = dataclasses.field(default_factory=list)
+    compress_ms: list[float] = dataclasses.field(default_factory=list)
+    read_ms: list[float] = dataclasses.field(default_factory=list)
+    model_ms: list[float] = dataclasses.field(default_factory=list)
+    physics_ms: list[float] = dataclasses.field(default_factory=list)
+    total_ms: list[float] = dataclasses.field(default_factory=list)
+    traces: dict[str, int] = dataclasses.field(default_factory=dict)
+
+    def padding_waste(self) -> float:
+        """Σ(bucket − count) / Σ bucket: the share of the model's image slots that were padding."""
+        total = sum(self.buckets)
+        return float(sum(b - c for b, c in zip(self.buckets, self.counts, strict=True)) / total)
+
+    def summary(self, skip: int = 1) -> dict:
+        """Medians over the calls (the first ``skip`` calls, which compile, are left out)."""
+
+        def median(values):
+            use = values[skip:] if len(values) > skip else values
+            return float(np.median(use)) if use else float("nan")
+
+        return {
+            "calls": len(self.counts),
+            "tokens_mean": float(np.mean(self.counts)) if self.counts else float("nan"),
+            "buckets_used": sorted(set(self.buckets)),
+            "model_compiles": sum(v for k, v in self.traces.items() if k.startswith("act_compact")),
+            "traces": dict(self.traces),
+            "padding_waste": self.padding_waste() if self.buckets else float("nan"),
+            "read_count_ms_median": median(self.read_ms),
+            "observe_ms_median": median(self.observe_ms),
+            "compress_ms_median": median(self.compress_ms),
+            "model_ms_median": median(self.model_ms),
+            "physics_ms_median": median(self.physics_ms),
+            "call_ms_median": median(self.total_ms),
+        }
+
+
+def _ms(start: float) -> float:
+    return (time.perf_counter() - start) * 1e3
+
+
+def deploy_step(
+    cfg: LoopConfig,
+    params,
+    text,
+    loop: LoopState,
+    buckets: Sequence[int],
+    stats: DeployStats | None = None,
+) -> tuple[LoopState, StepRecord, dict]:
+    """One model call of the deployment loop.
+
+    Returns:
+      ``(next loop state, record, extras)``; ``extras`` holds this call's ``reduced``,
+      ``compressor_state`` (after the step), ``rgb`` and ``bucket`` for figures.
+    """
+    start = time.perf_counter()
+    frame, rgb, carrying = jax.block_until_ready(observe(cfg, params, loop))
+    observed = time.perf_counter()
+    reduced, compressor_state = jax.block_until_ready(compress(cfg, loop.compressor, frame))
+    compressed = time.perf_counter()
+    count = int(reduced.num_tokens)  # the one host sync the bucket choice needs
+    read = time.perf_counter()
+    bucket = select_bucket(count, buckets)
+    chunk, attention, kept, used = jax.block_until_ready(
+        act_compact(cfg, params, text, reduced, bucket, sampling_key(loop))
+    )
+    acted = time.perf_counter()
+    loop_next, record = jax.block_until_ready(
+        finish(cfg, loop, compressor_state, chunk, attention, kept, used, carrying)
+    )
+    if stats is not None:
+        stats.counts.append(count)
+        stats.buckets.append(bucket)
+        stats.observe_ms.append((observed - start) * 1e3)
+        stats.compress_ms.append((compressed - observed) * 1e3)
+        stats.read_ms.append((read - compressed) * 1e3)
+        stats.model_ms.append((acted - read) * 1e3)
+        stats.physics_ms.append(_ms(acted))
+        stats.total_ms.append(_ms(start))
+    extras = {
+        "reduced": reduced,
+        "compressor_state": compressor_state,
+        "rgb": rgb,
+        "bucket": bucket,
+    }
+    return loop_next, record, extras
+
+
+def run_deployment(
+    cfg: LoopConfig,
+    params,
+    text,
+    key: jax.Array,
+    *,
+    num_calls: int | None = None,
+    buckets: Sequence[int] | None = None,
+    on_call: Callable[[int, StepRecord, dict], None] | None = None,
+    until_episodes: int | None = None,
+) -> tuple[list[StepRecord], DeployStats]:
+    """Runs the deployment loop for ``num_calls`` calls (default ``cfg.num_calls``).
+
+    Args:
+      cfg, params, text, key: as for `rollout`.
+      num_calls: model calls to make.
+      buckets: the static capacities; default `make_buckets(N)` (always includes N, so no valid
+        token is ever dropped).
+      on_call: called after each call with ``(index, record, extras)`` (progress bars, figures).
+      until_episodes: stop once this many episodes have ended.
+
+    Returns:
+      ``(records, stats)``: one host-side `StepRecord` per call and the `DeployStats`.
+    """
+    buckets = tuple(make_buckets(cfg.num_tokens) if buckets is None else buckets)
+    if max(buckets) < cfg.num_tokens:
+        raise ValueError(
+            f"run_deployment: the largest bucket {max(buckets)} is below N={cfg.num_tokens}; "
+            "valid tokens could not fit"
+        )
+    before = collections.Counter(TRACES)
+    stats = DeployStats()
+    loop = init_loop(cfg, key)
+    records = []
+    ended = 0
+    for index in range(cfg.num_calls if num_calls is None else num_calls):
+        loop, record, extras = deploy_step(cfg, params, text, loop, buckets, stats)
+        record = jax.device_get(record)
+        records.append(record)
+        if on_call is not None:
+            on_call(index, record, extras)
+        ended += int(record.done)
+        if until_episodes is not None and ended >= until_episodes:
+            break
+    stats.traces = {k: TRACES[k] - before.get(k, 0) for k in TRACES if TRACES[k] > before.get(k, 0)}
+    return records, stats

@@ -1,0 +1,398 @@
+"""The closed loop in one pure function: render → encode → compress → act → step physics.
+
+`rollout` runs a whole episode (or several, with auto-reset) inside one ``lax.scan``; one scan
+iteration is one *model call*:
+
+1. render both cameras of the MJX scene (RGB + depth) and encode the RGB images with the model's
+   SigLIP (`models.encode_images`);
+2. build the compressor's `Frame` from the tokens, the primary camera's depth, the *previous*
+   call's attention and action chunk, and whether the gripper carries a cube; `compressor.step`;
+3. run `models.sample_actions` on the masked fixed-capacity tokens (all N slots, the compressor's
+   mask; position ids = each token's representative patch index, or openpi's cumsum rule);
+4. map the model's text→image attention back to the N slots by position (it feeds the next Frame),
+   keep the first 7 action dims (LIBERO layout) and execute the first ``execute`` of the H actions
+   (openpi's LIBERO habit), stepping MJX after each;
+5. auto-reset (brax style): when the episode succeeded or ran out of calls, env state, compressor
+   state, attention and chunk become ``where(done, fresh, current)`` with a fresh, differently
+   seeded scene.
+
+The identity compressor (``compressors.get("identity")``) gives the uncompressed reference in the
+same code path; FastV (kind ``"model"``) prunes inside the model via its prune hook.
+
+Everything is a pytree and `jax.vmap` over keys runs many environments (different seeds → different
+initial scenes) with results equal to a loop over them.
+
+Example:
+  >>> cfg = make_loop_config("pick_place", policy_small.get_config(), "depthcache")  # doctest: +SKIP
+  >>> params = models.init_params(cfg.model, jax.random.key(0))                      # doctest: +SKIP
+  >>> text = instruction_tokens(cfg)                                                 # doctest: +SKIP
+  >>> state, records = jax.jit(rollout, static_argnums=0)(cfg, params, text, key)    # doctest: +SKIP
+  >>> batched = jax.vmap(rollout, in_axes=(None, None, None, 0))                     # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from depthcache_jax import compressors, models, sim
+from depthcache_jax.compressors import MODEL, Compressor
+from depthcache_jax.config import AUXILIARY, PRIMARY, ViewSpec
+from depthcache_jax.types import Frame
+
+#: LIBERO action layout: the sim executes the first 7 dims of the model's (padded) action vector.
+SIM_ACTION_DIM = 7
+#: Sim camera → model camera, in observation order.
+CAMERA_MAP = {"third_person": "base_0_rgb", "wrist": "left_wrist_0_rgb"}
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Static settings of the closed loop (hashable: pass as a static argument).
+
+    Attributes:
+      task: the `sim.Task` (its resolution is the render size of both cameras).
+      model: the policy's `models.ModelConfig` (cameras ``base_0_rgb``, ``left_wrist_0_rgb``).
+      compressor: a `compressors.Compressor` whose views match the model's patch grid and width.
+      num_calls: model calls per `rollout` (the scan length).
+      execute: actions executed per call, the first k of the model's H (openpi's LIBERO: 5 of 10).
+      episode_calls: calls per episode before a forced reset; default ⌈task.max_steps / execute⌉.
+      positions: image position ids: ``"patch"`` (each token's representative patch index in the
+        concatenated cameras: a valid token keeps its uncompressed id) or ``"cumsum"`` (openpi's
+        cumsum(mask) − 1).
+      proportional_attention: add log(size) to merged tokens' attention logits (ToMe); default off.
+    """
+
+    task: Any
+    model: Any
+    compressor: Compressor
+    num_calls: int
+    execute: int = 5
+    episode_calls: int | None = None
+    positions: Literal["patch", "cumsum"] = "patch"
+    proportional_attention: bool = False
+
+    def __post_init__(self):
+        horizon = self.model.action_horizon
+        if not 1 <= self.execute <= horizon:
+            raise ValueError(f"LoopConfig.execute: need 1 <= execute <= H={horizon}")
+        if self.num_calls < 1:
+            raise ValueError(f"LoopConfig.num_calls must be >= 1, got {self.num_calls}")
+        if self.positions not in ("patch", "cumsum"):
+            raise ValueError(f"LoopConfig.positions: 'patch' or 'cumsum', got {self.positions!r}")
+        views = self.compressor.views
+        grid = self.model.vision.image_size // self.model.vision.patch_size
+        for view in views:
+            if view.grid != (grid, grid) or view.token_dim != self.model.width:
+                raise ValueError(
+                    f"LoopConfig: compressor view {view.name!r} has grid {view.grid} and width "
+                    f"{view.token_dim}; the model gives ({grid}, {grid}) x {self.model.width}"
+                )
+        if tuple(v.name for v in views) != tuple(self.model.cameras):
+            raise ValueError(
+                f"LoopConfig: compressor views {[v.name for v in views]} != model cameras "
+                f"{list(self.model.cameras)}"
+            )
+
+    @property
+    def calls_per_episode(self) -> int:
+        if self.episode_calls is not None:
+            return self.episode_calls
+        return -(-self.task.max_steps // self.execute)
+
+    @property
+    def num_tokens(self) -> int:
+        return sum(v.num_patches for v in self.compressor.views)
+
+
+def loop_views(model, resolution: int) -> tuple[ViewSpec, ...]:
+    """Compressor views for ``model``'s cameras: primary with depth at ``resolution``, wrist without."""
+    grid = model.vision.image_size // model.vision.patch_size
+    views = []
+    for index, name in enumerate(model.cameras):
+        if index == 0:
+            views.append(ViewSpec(name, PRIMARY, (grid, grid), model.width, (resolution,) * 2))
+        else:
+            views.append(ViewSpec(name, AUXILIARY, (grid, grid), model.width, None))
+    return tuple(views)
+
+
+def make_loop_config(
+    task: str | Any,
+    model,
+    compressor: str | Compressor = "depthcache",
+    *,
+    num_calls: int | None = None,
+    resolution: int | None = None,
+    max_steps: int | None = None,
+    **overrides,
+) -> LoopConfig:
+    """A `LoopConfig` with the compressor's views built from the model's layout.
+
+    Args:
+      task: a task name (`sim.TASK_NAMES`) or a `sim.Task`.
+      model: the policy's `ModelConfig`.
+      compressor: a registry name (``"depthcache"``, ``"identity"``, ``"fastv"``, ...) or a
+        `Compressor` (its views are replaced to match the model).
+      num_calls: scan length; default one episode.
+      resolution: render size; default the model's image size.
+      max_steps: episode length in control steps (default the task's).
+      **overrides: further `LoopConfig` fields (``execute``, ``positions``, ...).
+    """
+    resolution = model.vision.image_size if resolution is None else resolution
+    if isinstance(task, str):
+        task = sim.make(task, resolution=resolution, max_steps=max_steps)
+    resolution = task.resolution[0]
+    views = loop_views(model, resolution)
+    if isinstance(compressor, str):
+        compressor = compressors.get(compressor, views=views)
+    else:
+        compressor = compressor.replace(views=views)
+    cfg = LoopConfig(task=task, model=model, compressor=compressor, num_calls=1, **overrides)
+    return dataclasses.replace(cfg, num_calls=num_calls or cfg.calls_per_episode)
+
+
+def instruction_tokens(cfg: LoopConfig, tokenizer=None) -> tuple[jax.Array, jax.Array]:
+    """``(text_tokens [L], text_mask [L])`` of the task instruction (built-in tokenizer)."""
+    tokenizer = models.BuiltinTokenizer() if tokenizer is None else tokenizer
+    tokens, mask = tokenizer.encode(cfg.task.instruction, max_len=cfg.model.max_token_len)
+    return jnp.asarray(tokens, jnp.int32), jnp.asarray(mask, bool)
+
+
+@struct.dataclass
+class LoopState:
+    """The closed loop's carry (one environment; ``vmap`` adds a batch axis).
+
+    Attributes:
+      env: the `sim.EnvState`.
+      compressor: the compressor's state.
+      attention: ``[N]`` the last model call's attention per slot (zeros at an episode start).
+      chunk: ``[H, 7]`` the last predicted action chunk (zeros at an episode start).
+      key: the environment's PRNG key (episode seeds and sampling noise derive from it).
+      episode: int32 episodes finished so far.
+      call: int32 model calls made in the current episode.
+      total_calls: int32 model calls made since `init_loop`.
+    """
+
+    env: Any
+    compressor: Any
+    attention: jax.Array
+    chunk: jax.Array
+    key: jax.Array
+    episode: jax.Array
+    call: jax.Array
+    total_calls: jax.Array
+
+
+@struct.dataclass
+class StepRecord:
+    """What one model call did (stacked over calls by `rollout`).
+
+    Attributes:
+      num_tokens: int32 image tokens the language model saw (after FastV's cut for FastV).
+      kept: ``[N]`` bool, which slots (patch positions) were kept.
+      actions: ``[H, 7]`` the predicted chunk (first ``execute`` executed).
+      gripper: float32 gripper aperture (m) after the executed actions.
+      carrying: bool, the gripper carried a cube when the frame was taken.
+      success: bool, the task was solved at some point during this call's actions.
+      done: bool, the episode ended with this call (the next call starts a fresh one).
+      episode: int32 index of the episode this call belongs to.
+    """
+
+    num_tokens: jax.Array
+    kept: jax.Array
+    actions: jax.Array
+    gripper: jax.Array
+    carrying: jax.Array
+    success: jax.Array
+    done: jax.Array
+    episode: jax.Array
+
+
+def _fresh(cfg: LoopConfig, key: jax.Array, episode, total_calls) -> LoopState:
+    episode_key = jax.random.fold_in(key, episode)
+    return LoopState(
+        env=cfg.task.reset(episode_key),
+        compressor=cfg.compressor.init(),
+        attention=jnp.zeros((cfg.num_tokens,), jnp.float32),
+        chunk=jnp.zeros((cfg.model.action_horizon, SIM_ACTION_DIM), jnp.float32),
+        key=key,
+        episode=jnp.asarray(episode, jnp.int32),
+        call=jnp.zeros((), jnp.int32),
+        total_calls=jnp.asarray(total_calls, jnp.int32),
+    )
+
+
+def init_loop(cfg: LoopConfig, key: jax.Array) -> LoopState:
+    """The loop's state before the first call: episode 0 of the environment seeded by ``key``."""
+    return _fresh(cfg, key, 0, 0)
+
+
+def observe_frame(cfg: LoopConfig, params, loop: LoopState) -> tuple[Frame, Any]:
+    """Render, encode and build the compressor's `Frame`; returns ``(frame, observation)``."""
+    obs = cfg.task.observe(loop.env)
+    images = {
+        CAMERA_MAP[camera]: rgb[None] for camera, rgb in zip(sim.CAMERAS, obs.rgb, strict=True)
+    }
+    tokens = models.encode_images(cfg.model, params, images)
+    views = cfg.compressor.views
+    depth = tuple(
+        obs.depth[index] if view.depth_shape is not None else None
+        for index, view in enumerate(views)
+    )
+    frame = Frame(
+        tokens=tuple(t[0].astype(jnp.float32) for t in tokens),
+        depth=depth,
+        attention=loop.attention,
+        actions=loop.chunk,
+        carrying=obs.carrying,
+    )
+    return frame, obs
+
+
+def _model_inputs(cfg: LoopConfig, tokens, mask, positions, sizes):
+    image_positions = positions[None] if cfg.positions == "patch" else None
+    image_sizes = sizes[None] if cfg.proportional_attention else None
+    return tokens[None].astype(jnp.float32), mask[None], image_positions, image_sizes
+
+
+def act(
+    cfg: LoopConfig, params, text, tokens, mask, positions, sizes, key
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The model call on ``C`` image tokens (any static C: N masked, or a compacted bucket).
+
+    Returns:
+      ``(chunk [H, 7], attention_slots [N], kept_slots [N], num_tokens)``: the first 7 action
+      dims; the model's attention mapped back to the N slots by position; the slots the model kept
+      (the valid ones, or FastV's survivors); the image tokens the model's later layers saw.
+    """
+    text_tokens, text_mask = text
+    image_tokens, image_mask, image_positions, image_sizes = _model_inputs(
+        cfg, tokens, mask, positions, sizes
+    )
+    prune = None
+    if cfg.compressor.kind == MODEL:
+        prune = cfg.compressor.config.model_prune(tokens.shape[0])
+    out = models.sample_actions(
+        cfg.model,
+        params,
+        image_tokens,
+        image_mask,
+        image_positions,
+        text_tokens[None],
+        text_mask[None],
+        key,
+        image_sizes=image_sizes,
+        prune=prune,
+    )
+    actions, attention = out[0], out[1]
+    kept = out[2][0] & mask if prune is not None else mask
+    num = cfg.num_tokens
+    slots = jnp.where(mask, positions, num)
+    attention_slots = jnp.zeros((num + 1,), jnp.float32).at[slots].add(attention[0])[:num]
+    kept_slots = jnp.zeros((num + 1,), bool).at[jnp.where(kept, positions, num)].set(True)[:num]
+    chunk = actions[0, :, :SIM_ACTION_DIM].astype(jnp.float32)
+    return chunk, attention_slots, kept_slots, kept.sum().astype(jnp.int32)
+
+
+def execute_chunk(cfg: LoopConfig, env, chunk) -> tuple[Any, jax.Array]:
+    """Executes the first ``cfg.execute`` actions of ``chunk``; ``(env, solved at any point)``."""
+
+    def one(state, action):
+        state = cfg.task.step(state, action)
+        return state, cfg.task.success(state)
+
+    env, solved = jax.lax.scan(one, env, chunk[: cfg.execute])
+    return env, solved.any()
+
+
+def advance(
+    cfg: LoopConfig,
+    loop: LoopState,
+    compressor_state,
+    chunk,
+    attention,
+    env,
+    success,
+    kept,
+    count,
+    carrying,
+) -> tuple[LoopState, StepRecord]:
+    """Book-keeping after a call: the record and the auto-reset ``where(done, fresh, current)``."""
+    call = loop.call + 1
+    done = success | (call >= cfg.calls_per_episode)
+    total = loop.total_calls + 1
+    current = loop.replace(
+        env=env,
+        compressor=compressor_state,
+        attention=attention,
+        chunk=chunk,
+        call=call,
+        total_calls=total,
+    )
+    fresh = _fresh(cfg, loop.key, loop.episode + 1, total)
+    record = StepRecord(
+        num_tokens=count,
+        kept=kept,
+        actions=chunk,
+        gripper=sim.tasks.aperture(env.data).astype(jnp.float32),
+        carrying=jnp.asarray(carrying, bool),
+        success=success,
+        done=done,
+        episode=loop.episode,
+    )
+    nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, current)
+    return nxt, record
+
+
+def loop_step(cfg: LoopConfig, params, text, loop: LoopState) -> tuple[LoopState, StepRecord]:
+    """One model call of the closed loop (the body of `rollout`'s scan)."""
+    frame, obs = observe_frame(cfg, params, loop)
+    reduced, compressor_state = cfg.compressor.step(loop.compressor, frame)
+    key = jax.random.fold_in(jax.random.fold_in(loop.key, 1 << 20), loop.total_calls)
+    chunk, attention, kept, count = act(
+        cfg,
+        params,
+        text,
+        reduced.tokens,
+        reduced.mask,
+        reduced.positions,
+        reduced.sizes,
+        key,
+    )
+    env, success = execute_chunk(cfg, loop.env, chunk)
+    return advance(
+        cfg, loop, compressor_state, chunk, attention, env, success, kept, count, obs.carrying
+    )
+
+
+def rollout(cfg: LoopConfig, params, text, key: jax.Array) -> tuple[LoopState, StepRecord]:
+    """``cfg.num_calls`` model calls of the closed loop inside one ``lax.scan``.
+
+    Args:
+      cfg: the static `LoopConfig`.
+      params: the model params.
+      text: ``(text_tokens [L], text_mask [L])`` from `instruction_tokens`.
+      key: the environment's PRNG key (``vmap`` over keys for many environments).
+
+    Returns:
+      ``(final LoopState, records)``: a `StepRecord` with a leading ``[num_calls]`` axis.
+    """
+    return jax.lax.scan(
+        lambda loop, _: loop_step(cfg, params, text, loop),
+        init_loop(cfg, key),
+        None,
+        length=cfg.num_calls,
+    )
+
+
+def episode_success(records: StepRecord) -> np.ndarray:
+    """Per finished-or-running episode (in order), whether it succeeded (host side, one env)."""
+    episodes = np.asarray(records.episode)
+    success = np.asarray(records.success)
+    return np.array([bool(success[episodes == e].any()) for e in np.unique(episodes)])

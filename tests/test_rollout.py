@@ -1,0 +1,138 @@
+"""The closed loop under lax.scan and vmap: equal to Python loops, auto-reset, compiled once."""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import functools  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from depthcache_jax import compressors, models  # noqa: E402
+from depthcache_jax.models.config import tiny_config  # noqa: E402
+from depthcache_jax.rollout import (  # noqa: E402
+    LoopConfig,
+    episode_success,
+    init_loop,
+    instruction_tokens,
+    loop_step,
+    loop_views,
+    make_loop_config,
+    rollout,
+)
+
+RESOLUTION = 32
+CALLS = 5
+
+pytestmark = pytest.mark.slow
+
+_TRACED: list[int] = []
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _jitted_step(cfg, params, text, loop):
+    _TRACED.append(1)  # runs once per trace
+    return loop_step(cfg, params, text, loop)
+
+
+_jitted_rollout = jax.jit(rollout, static_argnums=0)
+
+
+def _config(name="depthcache", **overrides) -> LoopConfig:
+    model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
+    views = loop_views(model, RESOLUTION)
+    # Warmup of one frame and one-shot merging, so a 2-call episode already compresses.
+    compressor = compressors.get(name, views=views, **overrides)
+    return make_loop_config(
+        "pick_place", model, compressor, num_calls=CALLS, resolution=RESOLUTION, episode_calls=2
+    )
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = _config(warmup_frames=1, merge_window=1, use_protection=False, r_min=0.5)
+    params = models.init_params(cfg.model, jax.random.key(0))
+    text = instruction_tokens(cfg)
+    return cfg, params, text
+
+
+@pytest.fixture(scope="module")
+def scanned(setup):
+    cfg, params, text = setup
+    return jax.device_get(_jitted_rollout(cfg, params, text, jax.random.key(1)))
+
+
+@pytest.fixture(scope="module")
+def looped(setup):
+    cfg, params, text = setup
+    loop = init_loop(cfg, jax.random.key(1))
+    states, records = [loop], []
+    for _ in range(CALLS):
+        loop, record = _jitted_step(cfg, params, text, loop)
+        states.append(loop)
+        records.append(record)
+    return jax.device_get(states), jax.device_get(records)
+
+
+def _assert_records_close(a, b):
+    for name in ("num_tokens", "kept", "done", "episode", "success", "carrying"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    np.testing.assert_allclose(a.actions, b.actions, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(a.gripper, b.gripper, atol=1e-5)
+
+
+def test_scan_equals_python_loop(scanned, looped):
+    _, records = scanned
+    _, loop_records = looped
+    stacked = jax.tree.map(lambda *xs: np.stack(xs), *loop_records)
+    _assert_records_close(records, stacked)
+    np.testing.assert_array_equal(records.episode, [0, 0, 1, 1, 2])
+    # Compression happened inside each episode, and the count went back to N after a reset.
+    counts = np.asarray(records.num_tokens)
+    assert counts[0] == 32 and counts[1] < 32 and counts[2] == 32 and counts[3] < 32
+    assert episode_success(records).shape == (3,)
+
+
+def test_auto_reset_gives_a_fresh_state(setup, looped):
+    cfg, _, _ = setup
+    states, records = looped
+    fresh_compressor = jax.device_get(cfg.compressor.init())
+    for index, record in enumerate(records):
+        after = states[index + 1]
+        if bool(record.done):
+            assert int(after.call) == 0 and int(after.episode) == int(record.episode) + 1
+            assert not np.asarray(after.attention).any() and not np.asarray(after.chunk).any()
+            for got, want in zip(
+                jax.tree.leaves(after.compressor), jax.tree.leaves(fresh_compressor), strict=True
+            ):
+                np.testing.assert_array_equal(got, want)
+            # A differently seeded scene: the cubes moved.
+            before = np.asarray(states[index].env.data.qpos)
+            assert not np.allclose(np.asarray(after.env.data.qpos)[6:], before[6:])
+        else:
+            assert int(after.call) == int(states[index].call) + 1
+
+
+def test_no_retrace_across_episodes(setup, looped):
+    cfg, params, text = setup
+    # `looped` made 5 calls over 3 episodes through one jitted step.
+    assert len(_TRACED) == 1
+    traces = models.pi05.TRACES["sample_actions"]
+    _jitted_rollout(cfg, params, text, jax.random.key(5))  # new seed: cached
+    _jitted_step(cfg, params, text, init_loop(cfg, jax.random.key(5)))
+    assert len(_TRACED) == 1 and models.pi05.TRACES["sample_actions"] == traces
+
+
+def test_vmap_equals_loop_over_environments(setup, scanned):
+    cfg, params, text = setup
+    keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
+    batched = jax.jit(jax.vmap(rollout, in_axes=(None, None, None, 0)), static_argnums=0)
+    _, records = jax.device_get(batched(cfg, params, text, keys))
+    _, second = jax.device_get(_jitted_rollout(cfg, params, text, jax.random.key(2)))
+    for index, single in enumerate([scanned[1], second]):
+        _assert_records_close(jax.tree.map(lambda x, i=index: x[i], records), single)
+    # Different seeds, different scenes.
+    assert not np.allclose(records.actions[0], records.actions[1])
