@@ -7,7 +7,9 @@ machine reads the last predicted action chunk (all H_a steps, so it switches *be
   (transit / transport): the wrist view is reduced by a uniform bipartite merge, recomputed every
   frame, at ``aux_merge_ratio``. [gap] The paper does not give this reduction.
 * **Full-View** when the gripper opens or closes within the chunk while motion is small (grasp /
-  release): every wrist token passes.
+  release): every wrist token passes. [gap] "Within the chunk" includes the command in force when
+  the chunk starts (the previous chunk's first command, carried in the state): chunked policies
+  switch the gripper between chunks, so a chunk alone is often constant.
 * otherwise the state is kept (hysteresis between ``aux_motion_low`` and ``aux_motion_high``).
 """
 
@@ -23,30 +25,45 @@ from depthcache_jax.types import AUX_FULL, AUX_MERGE
 
 
 def chunk_signals(
-    cfg: DepthCacheConfig, actions: Float[Array, "H A"]
+    cfg: DepthCacheConfig,
+    actions: Float[Array, "H A"],
+    in_force: Float[Array, ""] | float = jnp.nan,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """``(motion, gripper_range)`` of an action chunk.
 
     motion: mean over the chunk of the end-effector translation norm per step (action units).
-    gripper_range: max − min of the gripper command over the chunk. Non-finite actions count as 0.
+    gripper_range: max − min of the gripper commands over the chunk and ``in_force`` (the command
+      being executed when the chunk starts; NaN = unknown, ignored). Non-finite actions count as 0.
     """
     actions = jnp.nan_to_num(actions.astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
     translation = actions[:, jnp.array(cfg.actions.translation)]
     motion = jnp.linalg.norm(translation, axis=-1).mean()
     gripper = actions[:, cfg.actions.gripper]
-    return motion, gripper.max() - gripper.min()
+    in_force = jnp.asarray(in_force, jnp.float32)
+    known = jnp.isfinite(in_force)
+    high = jnp.maximum(gripper.max(), jnp.where(known, in_force, -jnp.inf))
+    low = jnp.minimum(gripper.min(), jnp.where(known, in_force, jnp.inf))
+    return motion, high - low
 
 
 def aux_transition(
-    cfg: DepthCacheConfig, mode: Int[Array, ""], actions: Float[Array, "H A"]
-) -> Int[Array, ""]:
-    """Next mode of the two-state machine given the last predicted chunk."""
-    motion, gripper_range = chunk_signals(cfg, actions)
+    cfg: DepthCacheConfig,
+    mode: Int[Array, ""],
+    in_force: Float[Array, ""],
+    actions: Float[Array, "H A"],
+) -> tuple[Int[Array, ""], Float[Array, ""]]:
+    """Next mode of the two-state machine given the last predicted chunk.
+
+    Returns:
+      ``(mode, in_force)``: the new mode and the gripper command now in force (the chunk's first).
+    """
+    motion, gripper_range = chunk_signals(cfg, actions, in_force)
     stable = gripper_range <= cfg.aux_gripper_change
     to_merge = stable & (motion > cfg.aux_motion_high)
     to_full = (~stable) & (motion < cfg.aux_motion_low)
     mode = jnp.where(to_merge, AUX_MERGE, jnp.where(to_full, AUX_FULL, mode))
-    return mode.astype(jnp.int32)
+    first = jnp.nan_to_num(actions[0, cfg.actions.gripper].astype(jnp.float32), nan=0.0)
+    return mode.astype(jnp.int32), first
 
 
 def aux_reduce(

@@ -67,6 +67,7 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         init_depth=jnp.zeros((patches,), jnp.float32),
         init_valid=jnp.zeros((patches,), bool),
         aux_mode=jnp.asarray(AUX_FULL, jnp.int32),
+        aux_gripper=jnp.zeros((), jnp.float32),
         reinit_count=i32(),
         restore_count=i32(),
     )
@@ -215,9 +216,11 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
         state,
     )
 
-    aux_mode = state.aux_mode
+    aux_mode, aux_gripper = state.aux_mode, state.aux_gripper
     if cfg.use_auxiliary and cfg.auxiliary_indices:
-        aux_mode = aux_transition(cfg, state.aux_mode, frame.actions)
+        aux_mode, aux_gripper = aux_transition(
+            cfg, state.aux_mode, state.aux_gripper, frame.actions
+        )
     assignments = []
     for position, (spec, view_tokens) in enumerate(zip(cfg.views, frame.tokens, strict=True)):
         if position == index:
@@ -227,5 +230,5 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
         else:
             assignments.append(jnp.arange(spec.num_patches, dtype=jnp.int32))
     reduced = reduce_views(tuple(frame.tokens), tuple(assignments))
-    state = state.replace(aux_mode=aux_mode, frame=_bump(state.frame))
+    state = state.replace(aux_mode=aux_mode, aux_gripper=aux_gripper, frame=_bump(state.frame))
     return reduced, state

@@ -116,8 +116,10 @@ class DepthCacheConfig:
       r_max: merge ratio of the farthest region, eq. (1).
       attention_std: P_att threshold is μ + attention_std·σ of the accumulated attention (paper: 1).
       edge_threshold [τ_edge]: a patch is a depth edge if the largest depth jump between adjacent
-        valid pixels inside it exceeds this. [gap] 0.03, i.e. a 3% relative jump when
-        ``edge_relative`` (|Δd|/d), metres otherwise.
+        valid pixels inside it exceeds this. [gap] 0.05, i.e. a 5% relative jump when
+        ``edge_relative`` (|Δd|/d), metres otherwise. On the MJX tabletop at 224² the jumps are
+        bimodal (70% of patches < 0.09, object and table borders > 1), so the value matters little
+        on clean depth; 0.05 stays above 1–2% sensor noise.
       edge_relative: use the relative jump |Δd|/min(d) so one τ_edge works near and far. [gap]
       depth_reduce: pixel → patch depth, ``"median"`` or ``"mean"`` of the valid pixels. [gap]
       min_valid_fraction: a patch whose valid-pixel fraction is below this has unknown depth and
@@ -144,7 +146,10 @@ class DepthCacheConfig:
         [-1, 1]).
       aux_motion_low: mean translation below which the chunk is "small motion" (→ Full-View when
         the gripper changes). [gap] 0.15.
-      aux_gripper_change: the gripper "changes" within the chunk when its range exceeds this. [gap] 0.5.
+      aux_gripper_change: the gripper "changes" within the chunk when the range of its commands,
+        together with the command in force (the previous chunk's first one), exceeds this. [gap]
+        0.5. Including the command in force matters: chunked policies (and our experts) switch the
+        gripper *between* chunks, so a chunk alone is often constant.
       aux_merge_ratio: share of wrist tokens removed in the Merge state. [gap] 0.75.
       actions: layout of the action vector.
       use_depth_partition / use_protection / use_progressive / use_restore / use_reinit /
@@ -158,7 +163,7 @@ class DepthCacheConfig:
     r_min: float = 0.1
     r_max: float = 0.7
     attention_std: float = 1.0
-    edge_threshold: float = 0.03
+    edge_threshold: float = 0.05
     edge_relative: bool = True
     depth_reduce: Literal["median", "mean"] = "median"
     min_valid_fraction: float = 0.25

@@ -113,6 +113,8 @@ class CacheState:
       init_valid: ``[P]`` bool, where ``init_depth`` is known.
       aux_mode: int32 scalar, ``AUX_FULL`` (0) or ``AUX_MERGE`` (1), shared by all auxiliary views
         (they are driven by the same action chunk).
+      aux_gripper: float32 scalar, the gripper command in force (the first command of the last
+        chunk seen); 0 (neutral, what an all-zero start-of-episode chunk carries) before any.
       reinit_count: int32 scalar, re-initializations so far (saturating; diagnostics).
       restore_count: int32 scalar, region restores so far (saturating; diagnostics).
     """
@@ -137,6 +139,7 @@ class CacheState:
     init_depth: jax.Array
     init_valid: jax.Array
     aux_mode: jax.Array
+    aux_gripper: jax.Array
     reinit_count: jax.Array
     restore_count: jax.Array
 

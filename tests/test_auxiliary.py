@@ -40,7 +40,18 @@ MID = 0.5 * (CFG.aux_motion_low + CFG.aux_motion_high)
     ],
 )
 def test_transitions(mode, motion, gripper, expected):
-    got = aux_transition(CFG, jnp.asarray(mode, jnp.int32), chunk(motion, gripper))
+    actions = chunk(motion, gripper)
+    in_force = jnp.asarray(gripper[0], jnp.float32)  # no change beyond the chunk itself
+    got, now = aux_transition(CFG, jnp.asarray(mode, jnp.int32), in_force, actions)
+    assert int(got) == expected
+    assert float(now) == float(actions[0, 6])
+
+
+@pytest.mark.parametrize(("in_force", "expected"), [(-1.0, AUX_FULL), (1.0, AUX_MERGE)])
+def test_a_switch_between_chunks_counts_as_a_change(in_force, expected):
+    """A constant 'close' chunk after an 'open' one is a grasp: Full-View while motion is small."""
+    constant_close = chunk(0.0, np.full(6, 1.0))
+    got, _ = aux_transition(CFG, jnp.asarray(AUX_MERGE), jnp.asarray(in_force), constant_close)
     assert int(got) == expected
 
 
@@ -51,6 +62,10 @@ def test_signals_use_the_configured_layout_and_ignore_nan():
     actions[0, 2] = np.nan
     motion, gripper_range = chunk_signals(CFG, jnp.asarray(actions))
     assert abs(float(motion) - 0.3) < 1e-6 and float(gripper_range) == 0.0
+    _, with_force = chunk_signals(CFG, jnp.asarray(actions), 1.0)
+    assert float(with_force) == 1.0, "the command in force joins the range"
+    _, unknown = chunk_signals(CFG, jnp.asarray(actions), float("nan"))
+    assert float(unknown) == 0.0, "an unknown command in force is ignored"
 
 
 def test_merge_reduction_size_and_full_view_identity():

@@ -240,6 +240,10 @@ def test_wrist_view_follows_the_action_chunk():
     start = CFG.view_offsets[1]
     wrist = lambda reduced: int(np.asarray(reduced.mask)[start:].sum())
     state = dc.init(CFG)
+    # The first chunk's open command differs from the neutral command in force at init (0): a
+    # change, so the machine holds Full-View for one call, then transit → Merge.
+    reduced, state = jitted(CFG)(state, make_frame(CFG, rng, actions=transit_chunk(CFG)))
+    assert int(state.aux_mode) == AUX_FULL and wrist(reduced) == 16
     reduced, state = jitted(CFG)(state, make_frame(CFG, rng, actions=transit_chunk(CFG)))
     assert int(state.aux_mode) == AUX_MERGE
     assert wrist(reduced) == 16 - int(CFG.aux_merge_ratio * 16)
@@ -351,6 +355,7 @@ def test_no_aux_passes_the_wrist_view():
     cfg = dc.ablation("no_aux", CFG)
     frame = make_frame(cfg, np.random.default_rng(9), actions=transit_chunk(cfg))
     reduced, state = jitted(cfg)(dc.init(cfg), frame)
+    reduced, state = jitted(cfg)(state, frame)
     assert int(state.aux_mode) == AUX_FULL
     assert int(np.asarray(reduced.mask)[cfg.view_offsets[1] :].sum()) == 16
 
