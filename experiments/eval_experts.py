@@ -41,7 +41,9 @@ def _commit() -> str:
         return "unknown"
 
 
-def evaluate(name: str, seeds: int, horizon: int, execute: int, seed0: int) -> dict:
+def evaluate(
+    name: str, seeds: int, horizon: int, execute: int, seed0: int, chunk: int = 32
+) -> dict:
     """Success statistics of the expert of task ``name`` over ``seeds`` initialisations."""
     task = sim.make(name, resolution=16)
     keys = jax.random.split(jax.random.key(seed0), seeds)
@@ -52,7 +54,13 @@ def evaluate(name: str, seeds: int, horizon: int, execute: int, seed0: int) -> d
         )
     )
     start = time.perf_counter()
-    final, trace = run(states)
+    # XLA:CPU deadlocks running the vmapped MJX step at batch >= 48 (every thread parked, see
+    # experiments/bench_sim.py), so the seeds run in chunks of at most `chunk`.
+    outs = []
+    for lo in range(0, seeds, chunk):
+        part = jax.tree_util.tree_map(lambda x, lo=lo: x[lo : lo + chunk], states)
+        outs.append(jax.device_get(run(part)))
+    final, trace = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *outs)
     trace = np.asarray(trace)
     elapsed = time.perf_counter() - start
     first = np.where(trace.any(axis=1), trace.argmax(axis=1), -1)
@@ -66,6 +74,7 @@ def evaluate(name: str, seeds: int, horizon: int, execute: int, seed0: int) -> d
         "mean_steps_to_success": float(first[first >= 0].mean()) if (first >= 0).any() else None,
         "failed_seeds": [int(i) for i in np.nonzero(~trace[:, -1])[0]],
         "seconds_incl_compile": round(elapsed, 1),
+        "chunk": chunk,
     }
     if task.perturb:
         out["push_fired_rate"] = float(np.asarray(final.pushed).mean())
@@ -79,12 +88,13 @@ def main(argv=None) -> None:
     parser.add_argument("--horizon", type=int, default=10)
     parser.add_argument("--execute", type=int, default=5)
     parser.add_argument("--seed0", type=int, default=1234)
+    parser.add_argument("--chunk", type=int, default=32, help="seeds per vmapped call")
     parser.add_argument("--out", default=str(RESULTS / "experts"))
     args = parser.parse_args(argv)
 
     rows = []
     for name in args.tasks:
-        row = evaluate(name, args.seeds, args.horizon, args.execute, args.seed0)
+        row = evaluate(name, args.seeds, args.horizon, args.execute, args.seed0, args.chunk)
         print(json.dumps(row), flush=True)
         rows.append(row)
     meta = {
