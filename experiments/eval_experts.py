@@ -48,11 +48,14 @@ def evaluate(
     task = sim.make(name, resolution=16)
     keys = jax.random.split(jax.random.key(seed0), seeds)
     states = jax.jit(jax.vmap(task.reset))(keys)
-    run = jax.jit(
-        jax.vmap(
-            lambda s: sim.rollout_expert(task, s, task.max_steps, horizon=horizon, execute=execute)
+
+    def episode(state):
+        final, trace = sim.rollout_expert(
+            task, state, task.max_steps, horizon=horizon, execute=execute
         )
-    )
+        return final.pushed, trace
+
+    run = jax.jit(jax.vmap(episode))
     start = time.perf_counter()
     # XLA:CPU deadlocks running the vmapped MJX step at batch >= 48 (every thread parked, see
     # experiments/bench_sim.py), so the seeds run in chunks of at most `chunk`.
@@ -60,8 +63,8 @@ def evaluate(
     for lo in range(0, seeds, chunk):
         part = jax.tree_util.tree_map(lambda x, lo=lo: x[lo : lo + chunk], states)
         outs.append(jax.device_get(run(part)))
-    final, trace = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *outs)
-    trace = np.asarray(trace)
+    pushed = np.concatenate([o[0] for o in outs])
+    trace = np.concatenate([o[1] for o in outs])
     elapsed = time.perf_counter() - start
     first = np.where(trace.any(axis=1), trace.argmax(axis=1), -1)
     out = {
@@ -77,7 +80,7 @@ def evaluate(
         "chunk": chunk,
     }
     if task.perturb:
-        out["push_fired_rate"] = float(np.asarray(final.pushed).mean())
+        out["push_fired_rate"] = float(pushed.mean())
     return out
 
 

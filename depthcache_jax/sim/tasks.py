@@ -204,7 +204,9 @@ def reset_state(scene: Scene, key: jax.Array, plan_obj, plan_dest, push: bool) -
 
     data = mjx.make_data(scene.mjx_model)
     data = data.replace(qpos=qpos, ctrl=ctrl)
-    data = mjx.forward(scene.mjx_model, data)
+    # Poses only (geoms, sites, cameras): all that observe and the expert read. The first step's
+    # mjx.step computes the rest; a full mjx.forward here would double the compile time of reset.
+    data = mjx.camlight(scene.mjx_model, mjx.kinematics(scene.mjx_model, data))
 
     angle = jax.random.uniform(k_push_dir, (), minval=-jnp.pi, maxval=jnp.pi)
     mag = jax.random.uniform(k_push_mag, (), minval=PUSH_RANGE[0], maxval=PUSH_RANGE[1])
