@@ -44,9 +44,15 @@ def render_fn(scene):
     return jax.jit(both)
 
 
+@jax.jit
+def _poses(model, data):
+    return mjx.camlight(model, mjx.kinematics(model, data))
+
+
 def _mjx_data(scene, qpos):
+    """Geom and camera poses for ``qpos`` (all the renderer reads; a full forward compiles slowly)."""
     data = mjx.make_data(scene.mjx_model).replace(qpos=jnp.asarray(qpos, jnp.float32))
-    return mjx.forward(scene.mjx_model, data)
+    return _poses(scene.mjx_model, data)
 
 
 @pytest.mark.parametrize("pose", range(len(POSES)))
