@@ -26,6 +26,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -58,6 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--model", default="policy_small", choices=("policy_small", "tiny"), help="policy config"
     )
     loop.add_argument("--checkpoint", default=None, help="params dir (default: checkpoints/...)")
+    loop.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a compressor config field (Python literal) wherever the field exists, "
+        "e.g. --set edge_threshold=0.3 --set warmup_frames=3; repeatable",
+    )
     loop.add_argument("--execute", type=int, default=5, help="actions executed per model call")
     loop.add_argument("--max-steps", type=int, default=None, help="control steps per episode")
     loop.add_argument(
@@ -267,6 +276,22 @@ def run_synthetic(args: argparse.Namespace) -> dict:
     return summary
 
 
+def parse_overrides(items: Sequence[str]) -> dict:
+    """``["edge_threshold=0.3", ...]`` → ``{"edge_threshold": 0.3}`` (values are Python literals)."""
+    import ast
+
+    overrides = {}
+    for item in items:
+        field, sep, value = item.partition("=")
+        if not sep or not field.strip():
+            raise SystemExit(f"--set expects FIELD=VALUE, got {item!r}")
+        try:
+            overrides[field.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            overrides[field.strip()] = value.strip()
+    return overrides
+
+
 def _policy(args):
     """``(model config, params, note)``: the trained checkpoint when there is one, else random."""
     import pathlib
@@ -345,11 +370,17 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
     )
     print(f"policy: {note}")
     text = rollout.instruction_tokens(base)
+    overrides = parse_overrides(args.set)
+    if overrides:
+        print(f"compressor overrides: {overrides}")
     results, rows, counts_by_name = {}, [], {}
     video = None
     for name in names:
+        compressor = compressors.get(name)
+        fields = {f.name for f in dataclasses.fields(compressor.config)}
+        compressor = compressor.replace(**{k: v for k, v in overrides.items() if k in fields})
         cfg = rollout.make_loop_config(
-            base.task, model, name, execute=args.execute, num_calls=base.calls_per_episode
+            base.task, model, compressor, execute=args.execute, num_calls=base.calls_per_episode
         )
         frames = []
         capture = video is None and cfg.compressor.kind != compressors.MODEL and name != "identity"
@@ -428,10 +459,14 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
     if "identity" in results:
         reference = results["identity"]["model_ms_median"]
         for name, summary in results.items():
-            if name != "identity":
-                print(
-                    f"model speedup {name} vs identity: {reference / summary['model_ms_median']:.2f}x"
-                )
+            if name == "identity":
+                continue
+            ratio = reference / summary["model_ms_median"]
+            same = summary["buckets_used"] == [total]
+            print(
+                f"model time identity / {name}: {ratio:.2f}x"
+                + (" (same full-length bucket every call: the difference is noise)" if same else "")
+            )
     if note.startswith("RANDOM"):
         print("NOTE: " + note)
 
@@ -480,6 +515,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
         "num_tokens_total": total,
         "execute": args.execute,
         "seed": args.seed,
+        "compressor_overrides": overrides,
         "compressors": results,
         "files": paths,
     }

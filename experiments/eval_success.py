@@ -36,8 +36,10 @@ import numpy as np  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import dataclasses  # noqa: E402
+
 from depthcache_jax import compressors, rollout  # noqa: E402
-from depthcache_jax.cli import _policy  # noqa: E402
+from depthcache_jax.cli import _policy, parse_overrides  # noqa: E402
 
 
 def _commit() -> str:
@@ -85,6 +87,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--model", default="policy_small", choices=("policy_small", "tiny"))
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--execute", type=int, default=5)
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help="compressor override"
+    )
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--sim-resolution", type=int, default=None)
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
@@ -105,9 +110,13 @@ def main(argv=None) -> dict:
         execute=args.execute,
     )
     text = rollout.instruction_tokens(base)
+    overrides = parse_overrides(args.set)
     results = {}
     for name in names:
-        cfg = rollout.make_loop_config(base.task, model, name, execute=args.execute)
+        compressor = compressors.get(name)
+        fields = {f.name for f in dataclasses.fields(compressor.config)}
+        compressor = compressor.replace(**{k: v for k, v in overrides.items() if k in fields})
+        cfg = rollout.make_loop_config(base.task, model, compressor, execute=args.execute)
         results[name] = evaluate(cfg, params, text, args.seeds, args.seed)
         r = results[name]
         print(
@@ -130,6 +139,7 @@ def main(argv=None) -> dict:
         "policy": model.name,
         "weights": note,
         "execute": args.execute,
+        "compressor_overrides": overrides,
         "num_tokens_total": base.num_tokens,
         "results": results,
     }
