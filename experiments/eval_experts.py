@@ -75,6 +75,7 @@ def evaluate(
         "success_rate": float(trace[:, -1].mean()),
         "ever_success_rate": float(trace.any(axis=1).mean()),
         "mean_steps_to_success": float(first[first >= 0].mean()) if (first >= 0).any() else None,
+        "max_steps_to_success": int(first.max()) if (first >= 0).all() else None,
         "failed_seeds": [int(i) for i in np.nonzero(~trace[:, -1])[0]],
         "seconds_incl_compile": round(elapsed, 1),
         "chunk": chunk,
@@ -118,14 +119,15 @@ def main(argv=None) -> None:
         f"Commit: `{meta['commit']}`, device: `{meta['device']}`, date: {meta['date']}  ",
         f"Chunks of {args.horizon} actions, first {args.execute} executed, no rendering.",
         "",
-        "| task | seeds | steps | success | ever succeeded | mean steps to success |",
+        "| task | seeds | steps | success | ever succeeded | mean / max steps to success |",
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
         steps = r["mean_steps_to_success"]
         lines.append(
             f"| {r['task']} | {r['seeds']} | {r['max_steps']} | {r['success_rate']:.3f} | "
-            f"{r['ever_success_rate']:.3f} | {steps if steps is None else round(steps, 1)} |"
+            f"{r['ever_success_rate']:.3f} | {steps if steps is None else round(steps, 1)} / "
+            f"{r['max_steps_to_success']} |"
         )
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
