@@ -131,6 +131,31 @@ def bench(task, batch: int, steps: int, renders: int, repeats: int, chunk: int =
     }
 
 
+def save_views(task, path: Path, steps: int = 60) -> None:
+    """Save RGB and depth of both cameras after ``steps`` expert control steps (a visual check)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    state = task.reset(jax.random.key(0))
+    state, _ = jax.jit(lambda s: sim.rollout_expert(task, s, steps))(state)
+    obs = jax.jit(task.observe)(state)
+    fig, axes = plt.subplots(2, 2, figsize=(8, 8))
+    for col, cam in enumerate(task.cameras):
+        axes[0, col].imshow(jax.device_get(obs.rgb[col]))
+        axes[0, col].set_title(f"{cam} rgb")
+        im = axes[1, col].imshow(jax.device_get(obs.depth[col]), cmap="viridis")
+        axes[1, col].set_title(f"{cam} z-depth (m)")
+        fig.colorbar(im, ax=axes[1, col], fraction=0.046)
+    for ax in axes.flat:
+        ax.axis("off")
+    fig.suptitle(f"{task.name}: '{task.instruction}', after {steps} expert steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", choices=["cpu", "gpu"], default="cpu")
@@ -141,6 +166,7 @@ def main(argv=None) -> None:
     parser.add_argument("--renders", type=int, default=4, help="observations per render scan")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--views", action="store_true", help="also save a PNG of both cameras")
     parser.add_argument(
         "--cpu-chunk",
         type=int,
@@ -181,8 +207,12 @@ def main(argv=None) -> None:
         f"Task {args.task}, {args.resolution}² images, 2 cameras; one control step = "
         f"{meta['n_substeps']} physics steps; vmap over the batch of a lax.scan; compile excluded.",
         "",
-        "On CPU, batches above 32 run as sequential vmapped chunks of 32 (`chunk` in the JSON): "
-        "XLA:CPU deadlocks on the vmapped MJX step at batch >= 48.",
+        (
+            f"Batches above {args.cpu_chunk} run as sequential vmapped chunks of {args.cpu_chunk} "
+            "(`chunk` in the JSON): XLA:CPU deadlocks on the vmapped MJX step at batch >= 48."
+            if args.device == "cpu" and args.cpu_chunk > 0
+            else "Plain vmap over the whole batch."
+        ),
         "",
         "| batch | physics steps/s | control steps/s | renders/s (per camera image) | "
         "ms per observe (2 cams, whole batch) | closed-loop control steps/s |",
@@ -195,6 +225,8 @@ def main(argv=None) -> None:
             f"{r['closed_loop_control_steps_per_s']:.1f} |"
         )
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    if args.views:
+        save_views(task, out.parent / f"sim_views_{args.device}.png")
 
 
 if __name__ == "__main__":
