@@ -67,7 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a compressor config field (Python literal) wherever the field exists, "
         "e.g. --set edge_threshold=0.3 --set warmup_frames=3; repeatable",
     )
-    loop.add_argument("--execute", type=int, default=5, help="actions executed per model call")
+    loop.add_argument(
+        "--execute",
+        type=int,
+        default=None,
+        help="actions executed per model call (default: the checkpoint's policy.json, else 5)",
+    )
     loop.add_argument("--max-steps", type=int, default=None, help="control steps per episode")
     loop.add_argument(
         "--sim-resolution", type=int, default=None, help="render size (default: the model's)"
@@ -332,6 +337,10 @@ def _policy(args):
     path = pathlib.Path(args.checkpoint or f"checkpoints/{model.name}_{args.task}")
     if (path / "params").is_dir() or (args.checkpoint and path.is_dir()):
         params = models.load_openpi_params(path, model)
+        info = path / "policy.json"
+        if getattr(args, "execute", None) is None and info.is_file():
+            # Run the policy with the receding horizon it was trained for.
+            args.execute = int(json.loads(info.read_text()).get("execute", 5))
         return model, params, f"trained checkpoint {path}"
     params = models.init_params(model, jax.random.key(args.seed))
     note = (
@@ -349,6 +358,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
     from depthcache_jax import compressors, deploy, rollout, viz
 
     model, params, note = _policy(args)
+    args.execute = 5 if args.execute is None else args.execute
     names = [n.strip() for n in args.compressors.split(",") if n.strip()]
     unknown = sorted(set(names) - set(compressors.names()))
     if unknown:
@@ -431,6 +441,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
                 "success": f"{summary['successes']}/{summary['episodes']}",
                 "buckets": ",".join(map(str, summary["buckets_used"])),
                 "compiles": summary["model_compiles"],
+                "xla": f"{summary['backend_compiles']} ({summary['compile_s']:.0f} s)",
                 "waste": f"{summary['padding_waste']:.3f}",
             }
         )
@@ -448,13 +459,16 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
                 ("success", "success"),
                 ("buckets", "buckets"),
                 ("compiles", "model compiles"),
+                ("xla", "XLA compiles"),
                 ("waste", "padding waste"),
             ],
         )
     )
     print(
         "ms are medians over calls after the first (render + encode + compressor + model + "
-        "physics); 'model ms' = compact + sample_actions on the chosen bucket."
+        "physics); 'model ms' = compact + sample_actions on the chosen bucket; 'model compiles' "
+        "= one per bucket; 'XLA compiles' counts every backend compile of the run (pieces shared "
+        "with an earlier compressor are not compiled again)."
     )
     if "identity" in results:
         reference = results["identity"]["model_ms_median"]

@@ -49,8 +49,22 @@ from depthcache_jax.rollout import (
 )
 from depthcache_jax.types import Reduced
 
-#: Traces per jitted piece (``"act_compact/<bucket>"`` per bucket): each trace is one compile.
+#: Traces per jitted piece (``"act_compact/<bucket>"`` per bucket).
 TRACES: collections.Counter[str] = collections.Counter()
+
+#: XLA backend compiles seen in this process (all of them, eager ops included) and their seconds.
+#: A trace count alone can miss a compile: jit re-lowers without re-tracing when only an input's
+#: placement changes, so the deployment loop reports both.
+BACKEND_COMPILES = {"count": 0, "seconds": 0.0}
+
+
+def _on_duration_event(event: str, duration: float, **_) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        BACKEND_COMPILES["count"] += 1
+        BACKEND_COMPILES["seconds"] += duration
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration_event)
 
 
 def sampling_key(loop: LoopState) -> jax.Array:
@@ -143,6 +157,12 @@ def _advance(
     )
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _init_loop(cfg: LoopConfig, key):
+    TRACES["init"] += 1
+    return init_loop(cfg, key)
+
+
 def finish(cfg: LoopConfig, loop, compressor_state, chunk, attention, kept, count, carrying):
     """Execute the first k actions in MJX, write the record, auto-reset when the episode ends."""
     env, success = _execute(_canonical(cfg), loop.env, chunk)
@@ -170,7 +190,9 @@ class DeployStats:
       observe_ms / compress_ms / read_ms / model_ms / physics_ms / total_ms: wall time of render +
         encode, the compressor step, reading the count on the host (after the compressor finished:
         the transfer and sync alone), compact + model, MJX + book-keeping, and the whole call.
-      traces: compiles per jitted piece during the run (``TRACES`` difference).
+      traces: traces per jitted piece during the run (``TRACES`` difference).
+      compiles: XLA backend compiles per call (0 once every piece and bucket is compiled).
+      compile_s: seconds of backend compilation per call.
     """
 
     counts: list[int] = dataclasses.field(default_factory=list)
@@ -182,6 +204,8 @@ class DeployStats:
     physics_ms: list[float] = dataclasses.field(default_factory=list)
     total_ms: list[float] = dataclasses.field(default_factory=list)
     traces: dict[str, int] = dataclasses.field(default_factory=dict)
+    compiles: list[int] = dataclasses.field(default_factory=list)
+    compile_s: list[float] = dataclasses.field(default_factory=list)
 
     def padding_waste(self) -> float:
         """Σ(bucket − count) / Σ bucket: the share of the model's image slots that were padding."""
@@ -201,6 +225,9 @@ class DeployStats:
             "buckets_used": sorted(set(self.buckets)),
             "model_compiles": sum(v for k, v in self.traces.items() if k.startswith("act_compact")),
             "traces": dict(self.traces),
+            "backend_compiles": int(sum(self.compiles)),
+            "compile_s": float(sum(self.compile_s)),
+            "calls_that_compiled": [i for i, c in enumerate(self.compiles) if c],
             "padding_waste": self.padding_waste() if self.buckets else float("nan"),
             "read_count_ms_median": median(self.read_ms),
             "observe_ms_median": median(self.observe_ms),
@@ -229,6 +256,7 @@ def deploy_step(
       ``(next loop state, record, extras)``; ``extras`` holds this call's ``reduced``,
       ``compressor_state`` (after the step), ``rgb`` and ``bucket`` for figures.
     """
+    compiles_before = dict(BACKEND_COMPILES)
     start = time.perf_counter()
     frame, rgb, carrying = jax.block_until_ready(observe(cfg, params, loop))
     observed = time.perf_counter()
@@ -253,6 +281,8 @@ def deploy_step(
         stats.model_ms.append((acted - read) * 1e3)
         stats.physics_ms.append(_ms(acted))
         stats.total_ms.append(_ms(start))
+        stats.compiles.append(BACKEND_COMPILES["count"] - compiles_before["count"])
+        stats.compile_s.append(BACKEND_COMPILES["seconds"] - compiles_before["seconds"])
     extras = {
         "reduced": reduced,
         "compressor_state": compressor_state,
@@ -294,7 +324,9 @@ def run_deployment(
         )
     before = collections.Counter(TRACES)
     stats = DeployStats()
-    loop = init_loop(cfg, key)
+    # Built by jit like every later state, so the first call's inputs are placed as the later
+    # calls' are (an eagerly built state made the second call compile everything once more).
+    loop = _init_loop(cfg, key)
     records = []
     ended = 0
     for index in range(cfg.num_calls if num_calls is None else num_calls):

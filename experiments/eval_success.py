@@ -86,7 +86,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", default="policy_small", choices=("policy_small", "tiny"))
     parser.add_argument("--checkpoint", default=None)
-    parser.add_argument("--execute", type=int, default=5)
+    parser.add_argument("--execute", type=int, default=None, help="default: policy.json, else 5")
     parser.add_argument(
         "--set", action="append", default=[], metavar="FIELD=VALUE", help="compressor override"
     )
@@ -96,6 +96,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
 
     model, params, note = _policy(args)
+    args.execute = 5 if args.execute is None else args.execute
     print(f"policy: {note}", flush=True)
     names = [n.strip() for n in args.compressors.split(",") if n.strip()]
     unknown = sorted(set(names) - set(compressors.names()))

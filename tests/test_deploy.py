@@ -119,10 +119,15 @@ def test_deployment_loop_compiles_once_per_bucket_and_reports():
     assert summary["model_compiles"] == len(summary["buckets_used"])
     for piece in ("observe", "compress", "execute", "advance"):
         assert stats.traces.get(piece, 0) <= 1, stats.traces
+    # XLA compiled only in the first call and where a bucket was first used (a trace count alone
+    # would miss a re-lowering).
+    for index in summary["calls_that_compiled"]:
+        assert index == 0 or stats.buckets[index] not in stats.buckets[:index], stats.compiles
     assert 0.0 <= summary["padding_waste"] < 1.0
     assert summary["read_count_ms_median"] >= 0.0
     # A second run (new seed) compiles nothing.
     _, again = deploy.run_deployment(cfg, params, text, jax.random.key(1), num_calls=2)
+    assert again.summary()["calls_that_compiled"] in ([], [0]), again.compiles
     assert all(
         k.startswith("act_compact") and k.split("/")[1] not in map(str, summary["buckets_used"])
         for k in again.traces
