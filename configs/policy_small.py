@@ -5,11 +5,12 @@ runs closed loop on a CPU: two cameras (third-person + wrist, openpi's lean layo
 masked right wrist) at 96² with patch 12, i.e. an 8×8 grid = 64 tokens per view, so DepthCache has
 a real patch grid to partition. 4 layers per stack; SigLIP and the prefix expert 128 wide, the
 action expert 64; horizon 10 (pi05_libero); no state in the prompt (pi05_libero), so the text is
-static per task and the whole closed loop stays inside ``jit``/``scan``.
+static per task and the whole closed loop stays inside ``jit``/``scan``. The preset itself lives in
+the package (`depthcache_jax.models.get_config("policy_small")`) so an installed package has it.
 
-Produced by (GPU machine, see experiments/results/train_policy.md for the numbers it gave)::
+Produced by (GPU machine; experiments/results/train_policy.md holds the numbers it gave)::
 
-    python experiments/train_policy.py --task pick_place --episodes 256 --steps 4000
+    python experiments/train_policy.py --task pick_place --episodes 192 --steps 3000
 
 Used by::
 
@@ -17,29 +18,11 @@ Used by::
     config = policy_small.get_config()
 """
 
-from depthcache_jax.models.config import GemmaConfig, SiglipConfig, tiny_config
-
-RESOLUTION = 96
-PATCH = 12
+from depthcache_jax.models.config import ModelConfig, policy_small_config
 
 
-def get_config(arg: str = ""):
+def get_config(arg: str = "") -> ModelConfig:
     """The small policy's `ModelConfig`; ``arg="bf16"`` computes in bfloat16."""
     if arg not in ("", "bf16"):
         raise KeyError(f"configs.policy_small: unknown variant {arg!r}; known: '', 'bf16'")
-    return tiny_config().replace(
-        name="policy_small",
-        vision=SiglipConfig(
-            width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=PATCH, image_size=RESOLUTION
-        ),
-        prefix_expert=GemmaConfig(
-            width=128, depth=4, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=32
-        ),
-        action_expert=GemmaConfig(
-            width=64, depth=4, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32
-        ),
-        cameras=("base_0_rgb", "left_wrist_0_rgb"),
-        action_horizon=10,
-        max_token_len=32,
-        dtype="bfloat16" if arg == "bf16" else "float32",
-    )
+    return policy_small_config("bfloat16" if arg == "bf16" else "float32")

@@ -205,12 +205,42 @@ def tiny_config(dtype: str = "float32") -> ModelConfig:
     )
 
 
-_PRESETS = {"pi05": pi05_config, "pi05_libero": lambda: pi05_config(10), "tiny": tiny_config}
+def policy_small_config(dtype: str = "float32") -> ModelConfig:
+    """The small policy trained here by behaviour cloning (``experiments/train_policy.py``).
+
+    pi0.5's structure with two cameras (openpi's lean layout) at 96² with patch 12 — an 8×8 grid,
+    64 tokens per view, so DepthCache has a real patch grid — 4 layers per stack, SigLIP and the
+    prefix expert 128 wide, the action expert 64; horizon 10 and no state in the prompt
+    (pi05_libero), so the text is static per task. About 2.0M parameters.
+    """
+    return tiny_config(dtype).replace(
+        name="policy_small",
+        vision=SiglipConfig(
+            width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=12, image_size=96
+        ),
+        prefix_expert=GemmaConfig(
+            width=128, depth=4, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=32
+        ),
+        action_expert=GemmaConfig(
+            width=64, depth=4, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32
+        ),
+        cameras=PI05_CAMERAS[:2],
+        max_token_len=32,
+    )
+
+
+_PRESETS = {
+    "pi05": pi05_config,
+    "pi05_libero": lambda: pi05_config(10),
+    "tiny": tiny_config,
+    "policy_small": policy_small_config,
+}
 
 
 def get_config(name: str) -> ModelConfig:
     """The named preset: ``"pi05"`` (openpi's full model, horizon 50), ``"pi05_libero"``
-    (horizon 10) or ``"tiny"`` (CPU-sized, same tree keys).
+    (horizon 10), ``"tiny"`` (CPU-sized, same tree keys) or ``"policy_small"`` (the policy
+    trained here).
 
     >>> get_config("tiny").depth
     2
