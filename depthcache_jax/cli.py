@@ -491,6 +491,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
             counts_by_name,
             total=total,
             title="Image tokens per model call (episodes back to back)",
+            xlabel="model call",
         )
     }
     if video is not None:

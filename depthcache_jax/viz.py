@@ -228,6 +228,7 @@ def plot_tokens_over_time(
     total: int | None = None,
     events: Mapping[str, Sequence[int]] | None = None,
     title: str | None = "Visual tokens per step",
+    xlabel: str = "step",
     ax=None,
 ) -> Figure:
     """Tokens per step, one line per run.
@@ -237,6 +238,7 @@ def plot_tokens_over_time(
       total: N_total, drawn as a dashed line (the uncompressed count).
       events: name → steps to mark with vertical lines (e.g. ``{"restore": [15], "re-init": [42]}``).
       title: axes title.
+      xlabel: x-axis label (``"model call"`` for the closed loop).
       ax: draw on this axes instead of a new figure.
     """
     if ax is None:
@@ -252,9 +254,9 @@ def plot_tokens_over_time(
     for (name, steps), color in zip((events or {}).items(), styles, strict=False):
         for n, when in enumerate(steps):
             ax.axvline(when, color=color, alpha=0.5, linewidth=1, label=name if n == 0 else None)
-    ax.set_xlabel("step")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("visual tokens")
-    ax.set_ylim(bottom=0)
+    ax.set_ylim(0, 1.08 * total if total else None)
     if title:
         ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, loc="lower left")
