@@ -4,6 +4,7 @@ import os
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
+import dataclasses  # noqa: E402
 import functools  # noqa: E402
 
 import jax  # noqa: E402
@@ -136,3 +137,18 @@ def test_vmap_equals_loop_over_environments(setup, scanned):
         _assert_records_close(jax.tree.map(lambda x, i=index: x[i], records), single)
     # Different seeds, different scenes.
     assert not np.allclose(records.actions[0], records.actions[1])
+
+
+def test_model_kind_compressor_prunes_inside_the_model():
+    # FastV: the compressor passes every token, the model keeps ⌈ρ·N⌉ after layer K, and the
+    # records count what the later layers saw; the same rollout code path as DepthCache.
+    cfg = _config("fastv", retention=0.5, prune_layer=1)
+    cfg = dataclasses.replace(cfg, num_calls=2)
+    params = models.init_params(cfg.model, jax.random.key(0))
+    _, records = jax.device_get(
+        _jitted_rollout(cfg, params, instruction_tokens(cfg), jax.random.key(1))
+    )
+    keep = cfg.compressor.config.keep_for(cfg.num_tokens)
+    assert keep == 16
+    np.testing.assert_array_equal(records.num_tokens, [keep, keep])
+    np.testing.assert_array_equal(np.asarray(records.kept).sum(axis=1), [keep, keep])
