@@ -18,7 +18,9 @@ from depthcache_jax.sim import controller
 from depthcache_jax.sim.tasks import carrying, stage_done
 
 RES = 16
-EPISODE = 300  # control steps: enough for every task's expert (sort is the longest, ~260)
+EPISODE = (
+    340  # control steps: every task's expert finishes (sort: mean 276, max 330 over 128 seeds)
+)
 SEEDS = 2
 
 
@@ -206,3 +208,17 @@ def test_stage_done_tracks_plan(tasks, episodes):
     scene = tasks["sort"].scene
     assert not np.asarray(stage_done(scene, _index(starts, i))).any()
     assert np.asarray(stage_done(scene, _index(final, i))).all()
+
+
+def test_observe_with_sensor_model(episodes):
+    _, starts, _, _ = episodes
+    state = _index(starts, 0)
+    clean = sim.make("pick_place", resolution=RES)
+    noisy = sim.make("pick_place", resolution=RES, sensor=sim.SensorModel(max_range=3.0))
+    ref, obs = jax.jit(lambda s: (clean.observe(s), noisy.observe(s)))(state)
+    for d_ref, d in zip(ref.depth, obs.depth):
+        d_ref, d = np.asarray(d_ref), np.asarray(d)
+        assert (d[d_ref > 3.0] == 0).all()  # the far wall is beyond range: holes
+        valid = d > 0
+        assert valid[d_ref <= 3.0].mean() > 0.5  # holes only at edges (and beyond range)
+        np.testing.assert_allclose(d[valid], d_ref[valid], atol=0.05)

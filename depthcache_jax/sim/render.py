@@ -73,15 +73,16 @@ class SensorModel:
     Attributes:
       max_range: depth beyond this (m) reads 0 (a hole).
       min_range: depth below this (m) reads 0.
-      edge_threshold: a pixel whose depth differs from a 4-neighbour by more than this fraction of
-        its own depth reads 0 (holes at depth discontinuities).
+      edge_threshold: a pixel whose inverse depth's second difference along rows or columns
+        exceeds this fraction of its own inverse depth reads 0 (holes at depth discontinuities;
+        planes, however slanted, keep their depth).
       quantization: depth is rounded to multiples of this (m); 0 disables.
       noise_std_at_1m: Gaussian noise std (m) at 1 m; it scales with depth² as for stereo sensors.
     """
 
     max_range: float = 3.0
     min_range: float = 0.05
-    edge_threshold: float = 0.08
+    edge_threshold: float = 0.04
     quantization: float = 0.001
     noise_std_at_1m: float = 0.002
 
@@ -90,9 +91,18 @@ def apply_sensor(
     depth: Float[Array, "H W"], key: jax.Array, sensor: SensorModel
 ) -> Float[Array, "H W"]:
     """Apply `SensorModel` to a clean z-depth map (metres); invalid pixels read 0."""
-    pad = jnp.pad(depth, 1, mode="edge")
-    neighbours = jnp.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]], axis=0)
-    edge = jnp.max(jnp.abs(neighbours - depth[None]), axis=0) > sensor.edge_threshold * depth
+    # Discontinuities, not slopes: inverse depth is affine in pixel coordinates across any plane,
+    # so its second difference is 0 on a slanted table or floor and large at occlusion boundaries.
+    inv = 1.0 / jnp.maximum(depth, 1e-6)
+
+    def curvature(x):  # |second difference| along axis 0, borders linearly extrapolated
+        up = jnp.concatenate([2 * x[:1] - x[1:2], x[:-1]], axis=0)
+        down = jnp.concatenate([x[1:], 2 * x[-1:] - x[-2:-1]], axis=0)
+        return jnp.abs(up + down - 2.0 * x)
+
+    curv_rows = curvature(inv)
+    curv_cols = curvature(inv.T).T
+    edge = jnp.maximum(curv_rows, curv_cols) > sensor.edge_threshold * inv
     noisy = depth + sensor.noise_std_at_1m * depth**2 * jax.random.normal(key, depth.shape)
     if sensor.quantization > 0:
         noisy = jnp.round(noisy / sensor.quantization) * sensor.quantization
