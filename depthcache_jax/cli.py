@@ -306,35 +306,17 @@ def _policy(args):
     from depthcache_jax import models
 
     if args.model == "policy_small":
-        try:
-            from configs import policy_small
-        except ImportError:  # run from outside the repository: same layout, built here
-            policy_small = None
-        if policy_small is not None:
-            model = policy_small.get_config()
-        else:
-            from depthcache_jax.models.config import GemmaConfig, SiglipConfig, tiny_config
-
-            model = tiny_config().replace(
-                name="policy_small",
-                vision=SiglipConfig(
-                    width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=12, image_size=96
-                ),
-                prefix_expert=GemmaConfig(
-                    width=128, depth=4, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=32
-                ),
-                action_expert=GemmaConfig(
-                    width=64, depth=4, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32
-                ),
-                cameras=("base_0_rgb", "left_wrist_0_rgb"),
-                action_horizon=10,
-                max_token_len=32,
-            )
+        model = models.get_config("policy_small")
     else:
         from depthcache_jax.models.config import tiny_config
 
         model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
-    path = pathlib.Path(args.checkpoint or f"checkpoints/{model.name}_{args.task}")
+    default = f"checkpoints/{model.name}_{args.task}"
+    path = pathlib.Path(args.checkpoint or default)
+    if args.checkpoint is None and not path.is_dir():
+        # An editable install run from elsewhere: the repository's own checkpoints folder.
+        in_repo = pathlib.Path(__file__).resolve().parents[1] / default
+        path = in_repo if in_repo.is_dir() else path
     if (path / "params").is_dir() or (args.checkpoint and path.is_dir()):
         params = models.load_openpi_params(path, model)
         info = path / "policy.json"
