@@ -152,3 +152,12 @@ def test_model_kind_compressor_prunes_inside_the_model():
     assert keep == 16
     np.testing.assert_array_equal(records.num_tokens, [keep, keep])
     np.testing.assert_array_equal(np.asarray(records.kept).sum(axis=1), [keep, keep])
+
+
+def test_identity_is_the_uncompressed_reference_in_the_same_path():
+    cfg = dataclasses.replace(_config("identity"), num_calls=2)
+    params = models.init_params(cfg.model, jax.random.key(0))
+    text = instruction_tokens(cfg)
+    _, records = jax.device_get(_jitted_rollout(cfg, params, text, jax.random.key(1)))
+    np.testing.assert_array_equal(records.num_tokens, [cfg.num_tokens] * 2)
+    assert np.asarray(records.kept).all()
