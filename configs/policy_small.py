@@ -2,8 +2,8 @@
 
 Same structure and tree keys as openpi's pi0.5, at a size that trains in minutes on one GPU and
 runs closed loop on a CPU: two cameras (third-person + wrist, openpi's lean layout without the
-masked right wrist) at 96² with patch 12, i.e. an 8×8 grid = 64 tokens per view, so DepthCache has
-a real patch grid to partition. 4 layers per stack; SigLIP and the prefix expert 128 wide, the
+masked right wrist) at 96² with patch 6, i.e. pi0.5's 16×16 grid = 256 tokens per view (on an 8×8
+grid the tabletop's depth band boundaries alone protected 62% of the patches). 4 layers per stack; SigLIP and the prefix expert 128 wide, the
 action expert 64; horizon 10 (pi05_libero); no state in the prompt (pi05_libero), so the text is
 static per task and the whole closed loop stays inside ``jit``/``scan``. The preset itself lives in
 the package (`depthcache_jax.models.get_config("policy_small")`) so an installed package has it.

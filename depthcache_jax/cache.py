@@ -101,37 +101,39 @@ def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
 def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
     """Accumulate attention; after the N-th frame build P, the regions and their targets (t0)."""
     attention, depth, known, steady, edge, _, _, _ = signals
-    attention_sum = state.attention_sum + attention
-    count = state.warmup_count + 1
-    protected, attended = protection_set(
-        attention_sum,
-        edge,
-        known,
-        num_std=cfg.attention_std,
-        edge_threshold=cfg.edge_threshold,
-        enabled=cfg.use_protection,
+    waiting = state.replace(
+        warmup_count=state.warmup_count + 1, attention_sum=state.attention_sum + attention
     )
-    region, region_depth, region_ratio, region_target = partition(cfg, depth, known, protected)
-    zeros = jnp.zeros((cfg.num_slots,), jnp.int32)
-    initialized = state.replace(
-        phase=jnp.asarray(MERGING, jnp.int32),
-        warmup_count=count,
-        attention_sum=attention_sum,
-        protected=protected,
-        attention_protected=attended,
-        region=region,
-        region_depth=region_depth,
-        region_ratio=region_ratio,
-        region_target=region_target,
-        region_progress=zeros,
-        region_merged=zeros,
-        restored=jnp.zeros((cfg.num_slots,), bool),
-        assignment=jnp.arange(cfg.primary.num_patches, dtype=jnp.int32),
-        init_depth=depth,
-        init_valid=steady,
-    )
-    waiting = state.replace(warmup_count=count, attention_sum=attention_sum)
-    return _select(count >= cfg.warmup_frames, initialized, waiting)
+
+    def initialize(state: CacheState) -> CacheState:
+        protected, attended = protection_set(
+            state.attention_sum,
+            edge,
+            known,
+            num_std=cfg.attention_std,
+            edge_threshold=cfg.edge_threshold,
+            enabled=cfg.use_protection,
+        )
+        region, region_depth, region_ratio, region_target = partition(cfg, depth, known, protected)
+        zeros = jnp.zeros((cfg.num_slots,), jnp.int32)
+        return state.replace(
+            phase=jnp.asarray(MERGING, jnp.int32),
+            protected=protected,
+            attention_protected=attended,
+            region=region,
+            region_depth=region_depth,
+            region_ratio=region_ratio,
+            region_target=region_target,
+            region_progress=zeros,
+            region_merged=zeros,
+            restored=jnp.zeros((cfg.num_slots,), bool),
+            assignment=jnp.arange(cfg.primary.num_patches, dtype=jnp.int32),
+            init_depth=depth,
+            init_valid=steady,
+        )
+
+    # Protection and K-Means run only on the N-th frame (at batch 1; under vmap both branches run).
+    return jax.lax.cond(waiting.warmup_count >= cfg.warmup_frames, initialize, lambda s: s, waiting)
 
 
 def _merging_step(cfg, state: CacheState, signals) -> CacheState:

@@ -208,15 +208,17 @@ def tiny_config(dtype: str = "float32") -> ModelConfig:
 def policy_small_config(dtype: str = "float32") -> ModelConfig:
     """The small policy trained here by behaviour cloning (``experiments/train_policy.py``).
 
-    pi0.5's structure with two cameras (openpi's lean layout) at 96² with patch 12 — an 8×8 grid,
-    64 tokens per view, so DepthCache has a real patch grid — 4 layers per stack, SigLIP and the
-    prefix expert 128 wide, the action expert 64; horizon 10 and no state in the prompt
-    (pi05_libero), so the text is static per task. About 2.0M parameters.
+    pi0.5's structure with two cameras (openpi's lean layout) at 96² with patch 6 — pi0.5's own
+    16×16 grid, 256 tokens per view. The grid matters more than the pixels: on an 8×8 grid every
+    depth band boundary of the tabletop (wall, table, floor) protects two whole patch rows, and
+    P_edge covered 62% of the view on MJX depth (35% at 16×16, as for pi0.5 at 224²). 4 layers per
+    stack, SigLIP and the prefix expert 128 wide, the action expert 64; horizon 10 and no state in
+    the prompt (pi05_libero), so the text is static per task. About 2.0M parameters.
     """
     return tiny_config(dtype).replace(
         name="policy_small",
         vision=SiglipConfig(
-            width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=12, image_size=96
+            width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=6, image_size=96
         ),
         prefix_expert=GemmaConfig(
             width=128, depth=4, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=32
