@@ -27,11 +27,9 @@ Writes ``experiments/results/bench_latency_<device>.{json,md}`` (command, commit
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import pathlib
-import subprocess
 import sys
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
@@ -42,24 +40,9 @@ import numpy as np  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common import provenance  # noqa: E402
+
 from depthcache_jax import deploy, models, rollout  # noqa: E402
-
-
-def provenance() -> dict:
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
-        ).stdout.strip()
-    except OSError:
-        commit = ""
-    device = jax.devices()[0]
-    return {
-        "command": " ".join(["python", *sys.argv]),
-        "commit": commit or "unknown",
-        "device": f"{device.platform}:{device.device_kind}",
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "jax": jax.__version__,
-    }
 
 
 def compile_free_median(values, buckets) -> float:

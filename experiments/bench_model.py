@@ -31,7 +31,6 @@ import datetime
 import json
 import pathlib
 import platform
-import subprocess
 import sys
 import time
 
@@ -40,6 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from common import git_commit  # noqa: E402
 
 from depthcache_jax import models  # noqa: E402
 
@@ -64,15 +65,6 @@ def make_cases(config: models.ModelConfig) -> list[dict]:
     cases.append(dict(name="fastv768", cameras=3, tokens=3 * n, text=TEXT_VALID, fastv=3 * n // 2))
     cases.append(dict(name="fastv512", cameras=2, tokens=2 * n, text=TEXT_VALID, fastv=n))
     return cases
-
-
-def _git_commit() -> str:
-    try:
-        root = pathlib.Path(__file__).resolve().parents[1]
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True)
-        return out.stdout.strip() or "unknown"
-    except OSError:
-        return "unknown"
 
 
 def _timed(fn, iters: int, warmup: int) -> list[float]:
@@ -219,7 +211,7 @@ def main(argv=None):
     device = jax.devices()[0]
     meta = dict(
         command="python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])]),
-        commit=_git_commit(),
+        commit=git_commit(),
         device=f"{device.platform}: {device.device_kind} ({platform.node()})",
         date=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         config=config.name,

@@ -23,36 +23,18 @@ import datetime
 import json
 import os
 import re
-import subprocess
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import git_commit
 
 from depthcache_jax import DepthCacheConfig, init, step
 from depthcache_jax.synthetic import make_episode
 
 TARGETS = {"cpu_ms_batch1": 10.0, "gpu_ms_batch1": 0.2}
-
-
-def _git_commit() -> str:
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", "depthcache_jax", "experiments/bench_step.py"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        return commit + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def _stats(millis) -> dict:
@@ -163,7 +145,7 @@ def main(argv=None) -> dict:
     result = {
         "benchmark": "bench_step",
         "command": "python " + " ".join([os.path.relpath(__file__), *(argv or sys.argv[1:])]),
-        "git_commit": _git_commit(),
+        "git_commit": git_commit("depthcache_jax", "experiments/bench_step.py"),
         "device": kind,
         "platform": device.platform,
         "num_devices": jax.device_count(),

@@ -24,7 +24,6 @@ import json
 import os
 import pathlib
 import re
-import subprocess
 import sys
 import time
 
@@ -38,17 +37,10 @@ sys.path.insert(0, str(ROOT))
 
 import dataclasses  # noqa: E402
 
+from common import git_commit  # noqa: E402
+
 from depthcache_jax import compressors, rollout  # noqa: E402
 from depthcache_jax.cli import _policy, parse_overrides  # noqa: E402
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def evaluate(cfg, params, text, seeds: int, base_seed: int) -> dict:
@@ -130,7 +122,7 @@ def main(argv=None) -> dict:
     result = {
         "benchmark": "eval_success",
         "command": "python " + " ".join([os.path.relpath(__file__), *(argv or sys.argv[1:])]),
-        "git_commit": _commit(),
+        "git_commit": git_commit(),
         "device": device.device_kind,
         "platform": device.platform,
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),

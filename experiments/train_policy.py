@@ -24,11 +24,9 @@ command, commit, device, date) and ``experiments/results/train_policy.md``.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import pathlib
-import subprocess
 import sys
 import time
 
@@ -43,28 +41,12 @@ from tqdm import tqdm  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common import provenance  # noqa: E402
+
 from configs import policy_small  # noqa: E402
 from depthcache_jax import models, sim  # noqa: E402
 
 CAMERA_MAP = {"third_person": "base_0_rgb", "wrist": "left_wrist_0_rgb"}
-
-
-def provenance() -> dict:
-    """Command, commit, device and date for the result files."""
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
-        ).stdout.strip()
-    except OSError:
-        commit = "unknown"
-    device = jax.devices()[0]
-    return {
-        "command": " ".join(["python", *sys.argv]),
-        "commit": commit or "unknown",
-        "device": f"{device.platform}:{device.device_kind}",
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "jax": jax.__version__,
-    }
 
 
 def make_collector(task, horizon: int, execute: int, num_chunks: int):
