@@ -378,7 +378,9 @@ class Task:
         return success(self.scene, state)
 
 
-_MAX_STEPS = {"pick_place": 160, "stack": 160, "sort": 400, "perturb": 180}
+# Generous: the slowest of 128 seeds needed 95 / 80 / 330 / 95 steps with 5-of-10 execution, and
+# 110 / 90 / 390 / 110 when executing whole 10-step chunks.
+_MAX_STEPS = {"pick_place": 160, "stack": 160, "sort": 480, "perturb": 180}
 
 
 def make(
@@ -404,7 +406,7 @@ def make(
       order: the three colours in the order ``sort`` puts them in the bin.
       sensor: optional `SensorModel` for depth (default: clean depth).
       shadows: render hard shadows.
-      max_steps: episode length in control steps (default per task: 160/160/400/180).
+      max_steps: episode length in control steps (default per task: 160/160/480/180).
       n_substeps: physics steps (5 ms) per control step; 10 = 20 Hz control.
 
     Returns:
