@@ -378,8 +378,8 @@ class Task:
         return success(self.scene, state)
 
 
-# Generous: the slowest of 128 seeds needed 95 / 80 / 330 / 95 steps with 5-of-10 execution, and
-# 110 / 90 / 390 / 110 when executing whole 10-step chunks.
+# Generous: the slowest seed needed 95 / 80 / 330 / 95 steps with 5-of-10 execution (128 seeds) and
+# 110 / 90 / 390 / 110 when executing whole 10-step chunks (32 seeds).
 _MAX_STEPS = {"pick_place": 160, "stack": 160, "sort": 480, "perturb": 180}
 
 
