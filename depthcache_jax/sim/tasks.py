@@ -362,7 +362,11 @@ class Task:
         return self.scene.control_dt
 
     def reset(self, key: jax.Array) -> EnvState:
-        """Randomised initial state. ``key``: a PRNG key (vmap over keys for a batch)."""
+        """Randomised initial state. ``key``: a PRNG key (vmap over keys for a batch).
+
+        ``state.data`` holds positions and poses (kinematics, cameras) only: contacts, forces and
+        accelerations are first computed by `step`.
+        """
         return reset_state(self.scene, key, self.plan_obj, self.plan_dest, self.perturb)
 
     def step(self, state: EnvState, action: Float[Array, "7"]) -> EnvState:
