@@ -35,6 +35,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from depthcache_jax import xla_flags
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line flags of the main job."""
@@ -525,11 +527,8 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m depthcache_jax``; returns the process exit code."""
     args = build_parser().parse_args(argv)
-    # MJX arms on XLA:CPU: the fusion emitters make the hinge chain pathologically slow (see
-    # shared mjx-notes). XLA reads the flags when the backend starts, i.e. at the first computation.
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_use_fusion_emitters=false").strip()
+    # MJX arms on XLA:CPU (see `xla_flags`); XLA reads the flags at the first computation.
+    xla_flags.configure()
     if args.steps < 1 or args.episodes < 1:
         raise SystemExit("--steps and --episodes must be >= 1")
     if args.synthetic:

@@ -28,11 +28,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import sys
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from depthcache_jax import xla_flags  # noqa: E402
+
+xla_flags.configure()  # before any JAX computation
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -27,7 +27,9 @@ if "--device" in sys.argv and sys.argv[sys.argv.index("--device") + 1] == "gpu":
 else:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     # Deep hinge chains and ray casting on XLA:CPU: see shared mjx-notes.
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    from depthcache_jax import xla_flags
+
+    xla_flags.configure()
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402

@@ -14,9 +14,9 @@ Writes ``experiments/results/experts.{json,md}`` (command, commit, device, date,
 
 from __future__ import annotations
 
-import os
+from depthcache_jax import xla_flags  # noqa: E402
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+xla_flags.configure()  # before any JAX computation
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402

@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import sys
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from depthcache_jax import xla_flags  # noqa: E402
+
+xla_flags.configure()  # before any JAX computation
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -2,12 +2,13 @@
 
 import os
 
-# Must be set before jax is imported anywhere. Deep hinge chains are pathologically slow with the
-# XLA:CPU fusion emitters (see shared mjx-notes); the flag costs rendering ~10%.
+# Before any JAX computation: CPU only, and the XLA:CPU flag MJX's hinge chains need where the
+# installed jaxlib still has it (see depthcache_jax.xla_flags).
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-_flags = os.environ.get("XLA_FLAGS", "")
-if "xla_cpu_use_fusion_emitters" not in _flags:
-    os.environ["XLA_FLAGS"] = (_flags + " --xla_cpu_use_fusion_emitters=false").strip()
+
+from depthcache_jax import xla_flags  # noqa: E402
+
+xla_flags.configure()
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 

@@ -1,8 +1,8 @@
 """The closed loop under lax.scan and vmap: equal to Python loops, auto-reset, compiled once."""
 
-import os
+from depthcache_jax import xla_flags  # noqa: E402
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+xla_flags.configure()  # before any JAX computation
 
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
