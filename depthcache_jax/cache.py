@@ -78,22 +78,18 @@ def _select(condition, on_true: CacheState, on_false: CacheState) -> CacheState:
 
 
 def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
-    """Back to warmup (eq. (4) fired): protection, regions and topology are dropped."""
-    fresh = init(cfg)
-    return state.replace(
-        phase=fresh.phase,
-        warmup_count=fresh.warmup_count,
-        attention_sum=fresh.attention_sum,
-        protected=fresh.protected,
-        attention_protected=fresh.attention_protected,
-        region=fresh.region,
-        region_depth=fresh.region_depth,
-        region_ratio=fresh.region_ratio,
-        region_target=fresh.region_target,
-        region_progress=fresh.region_progress,
-        region_merged=fresh.region_merged,
-        restored=fresh.restored,
-        assignment=fresh.assignment,
+    """Back to warmup (eq. (4) fired): a fresh cycle that keeps only what outlives a cycle — the
+    frame counter, the depth history, the wrist machine and the diagnostics counters."""
+    return init(cfg).replace(
+        frame=state.frame,
+        depth_history=state.depth_history,
+        history_valid=state.history_valid,
+        history_head=state.history_head,
+        init_depth=state.init_depth,
+        init_valid=state.init_valid,
+        aux_mode=state.aux_mode,
+        aux_gripper=state.aux_gripper,
+        restore_count=state.restore_count,
         reinit_count=_bump(state.reinit_count),
     )
 

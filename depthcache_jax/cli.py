@@ -299,6 +299,32 @@ def parse_overrides(items: Sequence[str]) -> dict:
     return overrides
 
 
+def resolve_loop(args):
+    """What the main job and ``experiments/eval_success.py`` both start from.
+
+    Returns:
+      ``(model config, params, note, compressor names, identity LoopConfig)``; ``note`` says
+      whether the params are a trained checkpoint or random weights.
+    """
+    from depthcache_jax import compressors, rollout
+
+    model, params, note = _policy(args)
+    args.execute = 5 if args.execute is None else args.execute
+    names = [n.strip() for n in args.compressors.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(compressors.names()))
+    if unknown:
+        raise SystemExit(f"unknown compressor(s) {unknown}; known: {compressors.names()}")
+    base = rollout.make_loop_config(
+        args.task,
+        model,
+        "identity",
+        resolution=args.sim_resolution,
+        max_steps=args.max_steps,
+        execute=args.execute,
+    )
+    return model, params, note, names, base
+
+
 def _policy(args):
     """``(model config, params, note)``: the trained checkpoint when there is one, else random."""
     import pathlib
@@ -341,20 +367,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
 
     from depthcache_jax import compressors, deploy, rollout, viz
 
-    model, params, note = _policy(args)
-    args.execute = 5 if args.execute is None else args.execute
-    names = [n.strip() for n in args.compressors.split(",") if n.strip()]
-    unknown = sorted(set(names) - set(compressors.names()))
-    if unknown:
-        raise SystemExit(f"unknown compressor(s) {unknown}; known: {compressors.names()}")
-    base = rollout.make_loop_config(
-        args.task,
-        model,
-        "identity",
-        resolution=args.sim_resolution,
-        max_steps=args.max_steps,
-        execute=args.execute,
-    )
+    model, params, note, names, base = resolve_loop(args)
     total = base.num_tokens
     print(
         f"Closed loop: task {args.task!r} ({base.task.instruction!r}), policy {model.name} "

@@ -42,7 +42,7 @@ import dataclasses  # noqa: E402
 from common import git_commit  # noqa: E402
 
 from depthcache_jax import compressors, rollout  # noqa: E402
-from depthcache_jax.cli import _policy, parse_overrides  # noqa: E402
+from depthcache_jax.cli import parse_overrides, resolve_loop  # noqa: E402
 
 
 def evaluate(cfg, params, text, seeds: int, base_seed: int) -> dict:
@@ -89,21 +89,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
 
-    model, params, note = _policy(args)
-    args.execute = 5 if args.execute is None else args.execute
+    model, params, note, names, base = resolve_loop(args)
     print(f"policy: {note}", flush=True)
-    names = [n.strip() for n in args.compressors.split(",") if n.strip()]
-    unknown = sorted(set(names) - set(compressors.names()))
-    if unknown:
-        raise SystemExit(f"unknown compressor(s) {unknown}; known: {compressors.names()}")
-    base = rollout.make_loop_config(
-        args.task,
-        model,
-        "identity",
-        resolution=args.sim_resolution,
-        max_steps=args.max_steps,
-        execute=args.execute,
-    )
     text = rollout.instruction_tokens(base)
     overrides = parse_overrides(args.set)
     results = {}
