@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--episodes", type=int, default=2, help="episodes per compressor")
     loop.add_argument(
         "--compressors",
-        default="identity,depthcache",
+        default="identity,depthcache,tome_uniform",
         help="comma-separated registry names (compressors.names())",
     )
     loop.add_argument(

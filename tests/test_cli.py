@@ -46,6 +46,7 @@ def test_synthetic_job_writes_table_and_files(tmp_path, capsys):
 def test_closed_loop_job_writes_table_video_and_plot(tmp_path, capsys):
     out = tmp_path / "loop"
     args = ["--model", "tiny", "--sim-resolution", "32", "--episodes", "1", "--max-steps", "10"]
+    args += ["--compressors", "identity,depthcache"]
     code = main([*args, "--out", str(out), "--no-progress"])
     assert code == 0
     printed = capsys.readouterr().out
