@@ -29,18 +29,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from depthcache_jax.compressors import identity
 from depthcache_jax.compressors.common import (
     CounterState,
-    bump,
     check_retention,
     check_views,
-    check_views_frame,
-    identity_assignment,
-    init_counter,
     kept_count,
 )
 from depthcache_jax.config import ViewSpec, pi05_views
-from depthcache_jax.matching import reduce_views
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -104,13 +100,10 @@ def keep_mask(scores: Float[Array, " N"], keep: int) -> Bool[Array, " N"]:
 
 def init(config: FastVConfig) -> CounterState:
     """A frame counter: FastV keeps no memory across model calls."""
-    del config
-    return init_counter()
+    return identity.init(config)
 
 
 def step(config: FastVConfig, state: CounterState, frame: Frame) -> tuple[Reduced, CounterState]:
-    """The identity before the LLM; the pruning is the model's, driven by `prune_layer`/`keep`."""
-    check_views_frame(config.views, frame)
-    assignments = tuple(identity_assignment(v) for v in config.views)
-    reduced = reduce_views(tuple(frame.tokens), assignments)
-    return reduced, CounterState(frame=bump(state.frame))
+    """The identity before the LLM (`identity.step`); the pruning is the model's, driven by
+    `prune_layer`/`keep`."""
+    return identity.step(config, state, frame)
