@@ -12,8 +12,94 @@ import dataclasses
 import math
 from typing import Literal
 
+import numpy as np
+
 PRIMARY: Literal["primary"] = "primary"
 AUXILIARY: Literal["auxiliary"] = "auxiliary"
+
+# ---- static field validation (shared by every compressor config) --------------------------------
+#
+# Configs are static jit arguments, so a bad value must fail when the config is built, with a message
+# that names the field; a silently accepted one (``warmup_frames=2.5`` acting as 3, a negative
+# threshold turning compression off) is worse than an error. The helpers return the value in a
+# canonical Python type (numpy scalars → int/float, lists → tuples) so equal configs hash alike.
+
+
+def _describe(value) -> str:
+    return f"{value!r} ({type(value).__name__})"
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+
+
+def check_int(owner: str, name: str, value, minimum: int | None = None, *, optional: bool = False):
+    """``value`` as an int ``>= minimum`` (``None`` passes when ``optional``); else a ValueError
+    naming ``owner.name``, the expected type and range and the value given."""
+    if value is None and optional:
+        return None
+    wanted = "an int" + (f" >= {minimum}" if minimum is not None else "")
+    wanted += " or None" if optional else ""
+    if not _is_int(value):
+        raise ValueError(f"{owner}.{name}: expected {wanted}, got {_describe(value)}")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{owner}.{name}: expected {wanted}, got {value}")
+    return int(value)
+
+
+def check_float(
+    owner: str,
+    name: str,
+    value,
+    low: float = -math.inf,
+    high: float = math.inf,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+):
+    """``value`` as a float in the interval ``[low, high]`` (``(`` / ``)`` where open); NaN never
+    passes, ±inf only where the interval reaches it. Else a ValueError naming ``owner.name``."""
+    interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    wanted = f"a number in {interval}"
+    if not (_is_int(value) or isinstance(value, float | np.floating)):
+        raise ValueError(f"{owner}.{name}: expected {wanted}, got {_describe(value)}")
+    value = float(value)
+    below = value <= low if low_open else value < low
+    above = value >= high if high_open else value > high
+    if math.isnan(value) or below or above:
+        raise ValueError(f"{owner}.{name}: expected {wanted}, got {value}")
+    return value
+
+
+def check_bool(owner: str, name: str, value) -> bool:
+    """``value`` as a bool (Python or numpy bool only; ``0``/``1`` are not accepted)."""
+    if not isinstance(value, bool | np.bool_):
+        raise ValueError(f"{owner}.{name}: expected a bool, got {_describe(value)}")
+    return bool(value)
+
+
+def check_choice(owner: str, name: str, value, choices: tuple):
+    """``value`` if it is one of ``choices``; else a ValueError listing them."""
+    if not isinstance(value, str | int) or value not in choices:
+        raise ValueError(f"{owner}.{name}: expected one of {choices}, got {_describe(value)}")
+    return value
+
+
+def check_int_tuple(owner: str, name: str, value, length: int | None, minimum: int | None):
+    """``value`` (a tuple or list of ints ``>= minimum``, of ``length`` if given) as a tuple."""
+    wanted = f"a tuple of {length if length is not None else ''} ints".replace("  ", " ")
+    wanted += f" >= {minimum}" if minimum is not None else ""
+    if not isinstance(value, tuple | list) or (length is not None and len(value) != length):
+        raise ValueError(f"{owner}.{name}: expected {wanted}, got {_describe(value)}")
+    if not all(_is_int(v) and (minimum is None or v >= minimum) for v in value):
+        raise ValueError(f"{owner}.{name}: expected {wanted}, got {value!r}")
+    return tuple(int(v) for v in value)
+
+
+def set_fields(instance, **values) -> None:
+    """Writes canonical values into a frozen dataclass from its ``__post_init__``."""
+    for name, value in values.items():
+        object.__setattr__(instance, name, value)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,24 +123,27 @@ class ViewSpec:
     depth_shape: tuple[int, int] | None = (224, 224)
 
     def __post_init__(self):
-        if self.role not in (PRIMARY, AUXILIARY):
-            raise ValueError(
-                f"ViewSpec {self.name!r}: role must be 'primary' or 'auxiliary', got {self.role!r}"
-            )
-        if len(self.grid) != 2 or min(self.grid) < 1:
-            raise ValueError(
-                f"ViewSpec {self.name!r}: grid must be two positive ints, got {self.grid}"
-            )
+        owner = f"ViewSpec({self.name!r})"
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"ViewSpec.name: expected a non-empty str, got {_describe(self.name)}")
+        check_choice(owner, "role", self.role, (PRIMARY, AUXILIARY))
+        set_fields(
+            self,
+            grid=check_int_tuple(owner, "grid", self.grid, 2, 1),
+            token_dim=check_int(owner, "token_dim", self.token_dim, 1),
+        )
         if self.depth_shape is None:
             if self.role == PRIMARY:
-                raise ValueError(f"ViewSpec {self.name!r}: the primary view needs a depth_shape")
+                raise ValueError(f"{owner}.depth_shape: the primary view needs a depth_shape")
         else:
+            set_fields(
+                self, depth_shape=check_int_tuple(owner, "depth_shape", self.depth_shape, 2, 1)
+            )
             rows, cols = self.grid
             height, width = self.depth_shape
             if height % rows or width % cols:
                 raise ValueError(
-                    f"ViewSpec {self.name!r}: depth_shape {self.depth_shape} is not a multiple of "
-                    f"grid {self.grid}"
+                    f"{owner}.depth_shape: {self.depth_shape} is not a multiple of grid {self.grid}"
                 )
 
     @property
@@ -93,10 +182,20 @@ class ActionLayout:
     gripper: int = 6
 
     def __post_init__(self):
-        dims = (*self.translation, self.gripper)
-        if any(not 0 <= d < self.action_dim for d in dims):
+        owner = "ActionLayout"
+        action_dim = check_int(owner, "action_dim", self.action_dim, 1)
+        translation = check_int_tuple(owner, "translation", self.translation, None, 0)
+        gripper = check_int(owner, "gripper", self.gripper, 0)
+        set_fields(self, action_dim=action_dim, translation=translation, gripper=gripper)
+        dims = (*translation, gripper)
+        if not translation or any(not 0 <= d < action_dim for d in dims):
             raise ValueError(
-                f"ActionLayout: indices {dims} out of range for action_dim={self.action_dim}"
+                f"ActionLayout: translation {translation} and gripper {gripper} must be indices "
+                f"in [0, action_dim={action_dim}) and translation non-empty"
+            )
+        if len(set(dims)) != len(dims):
+            raise ValueError(
+                f"ActionLayout: translation {translation} and gripper {gripper} must be distinct"
             )
 
 
@@ -188,41 +287,64 @@ class DepthCacheConfig:
     use_auxiliary: bool = True
 
     def __post_init__(self):
-        roles = [v.role for v in self.views]
-        if roles.count(PRIMARY) != 1:
-            raise ValueError(
-                f"DepthCacheConfig.views: exactly one primary view needed, got roles {roles}"
-            )
-        if len({v.token_dim for v in self.views}) != 1:
-            dims = [v.token_dim for v in self.views]
-            raise ValueError(f"DepthCacheConfig.views: all views need one token_dim, got {dims}")
-        if len({v.name for v in self.views}) != len(self.views):
-            raise ValueError("DepthCacheConfig.views: view names must be unique")
-        for name in ("warmup_frames", "num_regions", "merge_window", "kmeans_iters"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"DepthCacheConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in (
-            "r_min",
-            "r_max",
-            "uniform_ratio",
-            "aux_merge_ratio",
-            "restore_fraction",
-            "min_valid_fraction",
-            "change_valid_fraction",
+        owner = "DepthCacheConfig"
+        views = self.views
+        if isinstance(views, list):
+            views = tuple(views)
+        if (
+            not isinstance(views, tuple)
+            or not views
+            or not all(isinstance(v, ViewSpec) for v in views)
         ):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"DepthCacheConfig.{name} must be in [0, 1], got {value}")
-        if self.r_min > self.r_max:
-            raise ValueError(f"DepthCacheConfig: r_min={self.r_min} > r_max={self.r_max}")
-        if self.depth_reduce not in ("median", "mean"):
+            raise ValueError(f"{owner}.views: expected a tuple of ViewSpec, got {_describe(views)}")
+        set_fields(self, views=views)
+        roles = [v.role for v in views]
+        if roles.count(PRIMARY) != 1:
+            raise ValueError(f"{owner}.views: exactly one primary view needed, got roles {roles}")
+        if len({v.token_dim for v in views}) != 1:
+            dims = [v.token_dim for v in views]
+            raise ValueError(f"{owner}.views: all views need one token_dim, got {dims}")
+        if len({v.name for v in views}) != len(views):
+            raise ValueError(f"{owner}.views: view names must be unique")
+        ints = {
+            name: check_int(owner, name, getattr(self, name), 1)
+            for name in ("warmup_frames", "num_regions", "merge_window", "kmeans_iters")
+        }
+        ints["history_len"] = check_int(owner, "history_len", self.history_len, 2, optional=True)
+        ints["merge_rounds"] = check_int(owner, "merge_rounds", self.merge_rounds, 1, optional=True)
+        unit = ("r_min", "r_max", "uniform_ratio", "aux_merge_ratio", "restore_fraction")
+        floats = {name: check_float(owner, name, getattr(self, name), 0.0, 1.0) for name in unit}
+        for name in ("min_valid_fraction", "change_valid_fraction"):
+            floats[name] = check_float(owner, name, getattr(self, name), 0.0, 1.0, low_open=True)
+        # Thresholds in metres (or a relative jump): > 0; inf means "never". A component is
+        # switched off with its use_* flag, not with a threshold that makes it fire everywhere.
+        for name in ("edge_threshold", "static_eps", "reinit_threshold"):
+            floats[name] = check_float(owner, name, getattr(self, name), 0.0, low_open=True)
+        for name in ("attention_std", "aux_motion_high", "aux_motion_low", "aux_gripper_change"):
+            floats[name] = check_float(owner, name, getattr(self, name), 0.0)
+        flags = (
+            "edge_relative",
+            "use_depth_partition",
+            "use_protection",
+            "use_progressive",
+            "use_restore",
+            "use_reinit",
+            "use_auxiliary",
+        )
+        bools = {name: check_bool(owner, name, getattr(self, name)) for name in flags}
+        check_choice(owner, "depth_reduce", self.depth_reduce, ("median", "mean"))
+        if not isinstance(self.actions, ActionLayout):
             raise ValueError(
-                f"DepthCacheConfig.depth_reduce: 'median' or 'mean', got {self.depth_reduce!r}"
+                f"{owner}.actions: expected an ActionLayout, got {_describe(self.actions)}"
             )
-        if self.history_len is not None and self.history_len < 2:
-            raise ValueError(f"DepthCacheConfig.history_len must be >= 2, got {self.history_len}")
-        if self.merge_rounds is not None and self.merge_rounds < 1:
-            raise ValueError(f"DepthCacheConfig.merge_rounds must be >= 1, got {self.merge_rounds}")
+        set_fields(self, **ints, **floats, **bools)
+        if self.r_min > self.r_max:
+            raise ValueError(f"{owner}.r_min: r_min={self.r_min} > r_max={self.r_max}")
+        if self.aux_motion_low > self.aux_motion_high:
+            raise ValueError(
+                f"{owner}.aux_motion_low: aux_motion_low={self.aux_motion_low} > "
+                f"aux_motion_high={self.aux_motion_high} (the hysteresis band is empty)"
+            )
 
     # ---- derived static quantities -------------------------------------------------------------
     @property

@@ -102,6 +102,36 @@ def test_get_applies_overrides_and_rejects_unknown_ones():
         compressors.get("identity", retention=0.5)
 
 
+BASELINES = ("identity", "tome_uniform", "random", "pool2x2", "fastv")
+BAD_BASELINE_VALUES = [
+    *((name, "views", bad) for name in BASELINES for bad in ((), "base")),
+    ("tome_uniform", "retention", 0.0),
+    ("tome_uniform", "retention", "0.5"),
+    ("tome_uniform", "retention", float("nan")),
+    ("random", "retention", 1.5),
+    ("random", "seed", 1.5),
+    ("random", "seed", "3"),
+    ("pool2x2", "retention", -0.25),
+    ("pool2x2", "block_order", "random"),
+    ("fastv", "retention", None),
+    ("fastv", "prune_layer", 0),
+    ("fastv", "prune_layer", 2.0),
+]
+
+
+@pytest.mark.parametrize(("name", "field", "value"), BAD_BASELINE_VALUES)
+def test_baseline_config_values_are_checked_naming_the_field(name, field, value):
+    owner = type(compressors.get(name).config).__name__
+    with pytest.raises(ValueError, match=rf"{owner}\.{field}: expected"):
+        compressors.get(name, **{field: value})
+
+
+def test_baseline_fields_all_have_rejected_values():
+    for name in BASELINES:
+        fields = {f.name for f in dataclasses.fields(compressors.get(name).config)}
+        assert fields == {f for n, f, _ in BAD_BASELINE_VALUES if n == name}, name
+
+
 def test_equal_compressors_share_a_jit_cache_as_static_arguments():
     traces = []
 

@@ -1,10 +1,13 @@
 """config.py: defaults, hashability, derived sizes, validation errors that name the field."""
 
+import dataclasses
+
 import jax
+import numpy as np
 import pytest
 
 import depthcache_jax as dc
-from depthcache_jax.config import ABLATIONS
+from depthcache_jax.config import ABLATIONS, pi05_views
 
 
 def test_default_is_pi05_two_camera_layout():
@@ -67,3 +70,104 @@ def test_ablations_flip_exactly_one_switch():
         changed = dc.ablation(name)
         diff = [f for f in base.__dataclass_fields__ if getattr(base, f) != getattr(changed, f)]
         assert len(diff) == 1 and diff[0].startswith("use_"), (name, diff)
+
+
+# Per field, values that must be rejected with a message naming the field: wrong types (a string,
+# a float for an int, an int for a bool) and out-of-range values (negative thresholds, zero sizes).
+BAD_VALUES = {
+    "views": [(), [1], "base"],
+    "warmup_frames": ["5", 2.5, 0, True, None],
+    "num_regions": [0, 1.0],
+    "merge_window": [0, "5"],
+    "r_min": [-0.1, "0.1", float("nan")],
+    "r_max": [1.5, None],
+    "attention_std": [-1.0, float("nan"), "1"],
+    "edge_threshold": [-0.05, 0.0, "0.05"],
+    "edge_relative": [1, "yes"],
+    "depth_reduce": ["max", 3],
+    "min_valid_fraction": [0.0, 1.5],
+    "change_valid_fraction": [0.0, -1.0],
+    "kmeans_iters": [0, 2.5],
+    "static_eps": [-0.01, 0.0],
+    "history_len": [1, 2.5],
+    "restore_fraction": [-0.1, 1.1],
+    "reinit_threshold": [-0.02, 0.0, float("nan")],
+    "uniform_ratio": [1.2, "0.4"],
+    "merge_rounds": [0, 1.5],
+    "aux_motion_high": [-0.3, float("nan")],
+    "aux_motion_low": [-0.15, 0.5],  # 0.5 > aux_motion_high = 0.3
+    "aux_gripper_change": [-0.5, "0.5"],
+    "aux_merge_ratio": [1.5, -0.1],
+    "actions": [None, (0, 1, 2)],
+    "use_depth_partition": [0, None],
+    "use_protection": [1],
+    "use_progressive": ["False"],
+    "use_restore": [0.0],
+    "use_reinit": [1],
+    "use_auxiliary": [None],
+}
+
+
+def test_every_field_has_rejected_values():
+    assert set(BAD_VALUES) == {f.name for f in dataclasses.fields(dc.DepthCacheConfig)}
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [(field, value) for field, values in BAD_VALUES.items() for value in values]
+)
+def test_bad_field_values_raise_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=rf"DepthCacheConfig\.{field}: ") as error:
+        dc.DepthCacheConfig(**{field: value})
+    if field not in ("views", "actions", "aux_motion_low", "depth_reduce"):
+        assert "expected" in str(error.value) and repr(value)[:3] in str(error.value)
+
+
+def test_canonical_values_keep_configs_equal_and_hashable():
+    odd = dc.DepthCacheConfig(warmup_frames=np.int64(3), r_min=0, views=list(pi05_views()))
+    plain = dc.DepthCacheConfig(warmup_frames=3, r_min=0.0)
+    assert odd == plain and hash(odd) == hash(plain)
+    assert type(odd.warmup_frames) is int and type(odd.r_min) is float
+    assert odd.replace(warmup_frames=4).warmup_frames == 4
+    with pytest.raises(ValueError, match="warmup_frames"):
+        plain.replace(warmup_frames=2.5)
+    # inf is a valid threshold ("never"): no depth edges, nothing ever re-initializes.
+    assert dc.DepthCacheConfig(edge_threshold=float("inf"), reinit_threshold=float("inf"))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"grid": (0, 4)}, r"ViewSpec\('cam'\)\.grid"),
+        ({"grid": (4, 4.0)}, r"\.grid"),
+        ({"token_dim": 0}, r"\.token_dim"),
+        ({"token_dim": "8"}, r"\.token_dim"),
+        ({"depth_shape": (16,)}, r"\.depth_shape"),
+        ({"role": "wrist"}, r"\.role"),
+    ],
+)
+def test_view_fields_are_checked(kwargs, message):
+    base = {
+        "name": "cam",
+        "role": "primary",
+        "grid": (4, 4),
+        "token_dim": 8,
+        "depth_shape": (16, 16),
+    }
+    with pytest.raises(ValueError, match=message):
+        dc.ViewSpec(**{**base, **kwargs})
+    assert dc.ViewSpec("cam", grid=[4, 4], depth_shape=[16, 16]).grid == (4, 4)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"action_dim": 0}, r"action_dim"),
+        ({"translation": (0, 1, 9)}, r"translation"),
+        ({"translation": ()}, r"translation"),
+        ({"gripper": 1}, r"distinct"),
+        ({"gripper": 6.0}, r"ActionLayout\.gripper"),
+    ],
+)
+def test_action_layout_fields_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        dc.ActionLayout(**kwargs)

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
-from depthcache_jax.config import ViewSpec
+from depthcache_jax.config import ViewSpec, check_float
 from depthcache_jax.types import Frame, Reduced, check_frame
 
 # Compressor kinds (`Compressor.kind`): which invariants of `Reduced` hold.
@@ -45,20 +45,23 @@ def kept_count(num_patches: int, retention: float) -> int:
     return min(num_patches, max(1, math.ceil(retention * num_patches - 1e-9)))
 
 
-def check_views(owner: str, views: tuple[ViewSpec, ...]) -> None:
-    """Static validation of a baseline config's ``views`` (raises naming ``owner``)."""
-    if not isinstance(views, tuple) or not views:
+def check_views(owner: str, views: tuple[ViewSpec, ...]) -> tuple[ViewSpec, ...]:
+    """Static validation of a baseline config's ``views`` (raises naming ``owner``); returns them
+    as a tuple (a list is accepted and converted, so the config stays hashable)."""
+    if isinstance(views, list):
+        views = tuple(views)
+    if not isinstance(views, tuple) or not views or not all(isinstance(v, ViewSpec) for v in views):
         raise ValueError(f"{owner}.views: expected a non-empty tuple of ViewSpec, got {views!r}")
     if len({v.name for v in views}) != len(views):
         raise ValueError(f"{owner}.views: view names must be unique")
     if len({v.token_dim for v in views}) != 1:
         raise ValueError(f"{owner}.views: all views need one token_dim")
+    return views
 
 
-def check_retention(owner: str, retention: float) -> None:
-    """Static validation of a retention ρ ∈ (0, 1] (raises naming ``owner``)."""
-    if not 0.0 < retention <= 1.0:
-        raise ValueError(f"{owner}.retention must be in (0, 1], got {retention}")
+def check_retention(owner: str, retention: float) -> float:
+    """Static validation of a retention ρ ∈ (0, 1] (raises naming ``owner``); returns a float."""
+    return check_float(owner, "retention", retention, 0.0, 1.0, low_open=True)
 
 
 @dataclasses.dataclass(frozen=True)

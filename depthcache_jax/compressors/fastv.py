@@ -36,7 +36,7 @@ from depthcache_jax.compressors.common import (
     check_views,
     kept_count,
 )
-from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.config import ViewSpec, check_int, pi05_views, set_fields
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -57,10 +57,9 @@ class FastVConfig:
     prune_layer: int = 2
 
     def __post_init__(self):
-        check_views("FastVConfig", self.views)
-        check_retention("FastVConfig", self.retention)
-        if self.prune_layer < 1:
-            raise ValueError(f"FastVConfig.prune_layer must be >= 1, got {self.prune_layer}")
+        set_fields(self, views=check_views("FastVConfig", self.views))
+        set_fields(self, retention=check_retention("FastVConfig", self.retention))
+        set_fields(self, prune_layer=check_int("FastVConfig", "prune_layer", self.prune_layer, 1))
 
     @property
     def num_image_tokens(self) -> int:

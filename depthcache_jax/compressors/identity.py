@@ -12,7 +12,7 @@ from depthcache_jax.compressors.common import (
     identity_assignment,
     init_counter,
 )
-from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.config import ViewSpec, pi05_views, set_fields
 from depthcache_jax.matching import reduce_views
 from depthcache_jax.types import Frame, Reduced
 
@@ -28,7 +28,7 @@ class IdentityConfig:
     views: tuple[ViewSpec, ...] = dataclasses.field(default_factory=pi05_views)
 
     def __post_init__(self):
-        check_views("IdentityConfig", self.views)
+        set_fields(self, views=check_views("IdentityConfig", self.views))
 
 
 def init(config: IdentityConfig) -> CounterState:

@@ -33,7 +33,7 @@ from depthcache_jax.compressors.common import (
     init_counter,
     kept_count,
 )
-from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.config import ViewSpec, check_choice, pi05_views, set_fields
 from depthcache_jax.matching import reduce_views
 from depthcache_jax.types import Frame, Reduced
 
@@ -66,12 +66,9 @@ class PoolConfig:
     block_order: Literal["variance", "spread"] = "variance"
 
     def __post_init__(self):
-        check_views("PoolConfig", self.views)
-        check_retention("PoolConfig", self.retention)
-        if self.block_order not in ("variance", "spread"):
-            raise ValueError(
-                f"PoolConfig.block_order: 'variance' or 'spread', got {self.block_order!r}"
-            )
+        set_fields(self, views=check_views("PoolConfig", self.views))
+        set_fields(self, retention=check_retention("PoolConfig", self.retention))
+        check_choice("PoolConfig", "block_order", self.block_order, ("variance", "spread"))
 
     def blocks_per_view(self) -> tuple[int, ...]:
         """2×2 blocks each view pools, ``b_v``."""

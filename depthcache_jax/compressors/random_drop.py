@@ -23,7 +23,7 @@ from depthcache_jax.compressors.common import (
     drop_reduced,
     kept_count,
 )
-from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.config import ViewSpec, check_int, pi05_views, set_fields
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -42,8 +42,9 @@ class RandomDropConfig:
     seed: int = 0
 
     def __post_init__(self):
-        check_views("RandomDropConfig", self.views)
-        check_retention("RandomDropConfig", self.retention)
+        set_fields(self, views=check_views("RandomDropConfig", self.views))
+        set_fields(self, retention=check_retention("RandomDropConfig", self.retention))
+        set_fields(self, seed=check_int("RandomDropConfig", "seed", self.seed))
 
     def keep_per_view(self) -> tuple[int, ...]:
         """Tokens each view keeps, ``⌈ρ·N_v⌉``."""

@@ -32,7 +32,7 @@ from depthcache_jax.compressors.common import (
     init_counter,
     kept_count,
 )
-from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.config import ViewSpec, pi05_views, set_fields
 from depthcache_jax.matching import merge_rounds, reduce_views
 from depthcache_jax.types import Frame, Reduced
 
@@ -64,8 +64,8 @@ class ToMeUniformConfig:
     retention: float = 0.6
 
     def __post_init__(self):
-        check_views("ToMeUniformConfig", self.views)
-        check_retention("ToMeUniformConfig", self.retention)
+        set_fields(self, views=check_views("ToMeUniformConfig", self.views))
+        set_fields(self, retention=check_retention("ToMeUniformConfig", self.retention))
 
     def keep_per_view(self) -> tuple[int, ...]:
         """Tokens each view keeps, ``⌈ρ·N_v⌉``."""
