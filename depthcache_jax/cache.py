@@ -9,6 +9,8 @@ same select.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -25,7 +27,16 @@ from depthcache_jax.schedule import (
     reinit_score,
     scheduled_merges,
 )
-from depthcache_jax.types import AUX_FULL, MERGING, WARMUP, CacheState, Frame, Reduced, check_frame
+from depthcache_jax.types import (
+    AUX_FULL,
+    MERGING,
+    WARMUP,
+    CacheState,
+    Frame,
+    Reduced,
+    check_frame,
+    check_state,
+)
 
 _COUNTER_MAX = 2**31 - 2
 
@@ -71,6 +82,12 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         reinit_count=i32(),
         restore_count=i32(),
     )
+
+
+@functools.cache
+def state_spec(cfg: DepthCacheConfig) -> CacheState:
+    """The abstract `CacheState` of ``cfg`` (shapes and dtypes of `init`), cached per config."""
+    return jax.eval_shape(functools.partial(init, cfg))
 
 
 def _select(condition, on_true: CacheState, on_false: CacheState) -> CacheState:
@@ -186,6 +203,7 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
       >>> reduced, state = jax.jit(step, static_argnums=0)(cfg, init(cfg), frame)  # doctest: +SKIP
     """
     check_frame(cfg, frame)
+    check_state(state_spec(cfg), state)
     index = cfg.primary_index
     view = cfg.primary
     tokens = frame.tokens[index]

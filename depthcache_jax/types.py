@@ -225,15 +225,26 @@ def check_frame(cfg: DepthCacheConfig, frame: Frame, action_dim: int | None = No
 def check_state(expected: Any, state: Any, name: str = "state") -> None:
     """Checks that ``state`` has the tree structure, shapes and dtypes of ``expected``.
 
-    ``expected`` is typically ``jax.eval_shape(functools.partial(init, cfg))``. Errors name the key path.
+    ``expected`` is typically ``jax.eval_shape(functools.partial(init, cfg))``. Errors name the key
+    path, the expected and the actual shape or dtype. Every compressor's ``step`` calls this at
+    trace time (free at run time), so a state from another config (grid, ``num_regions``, history
+    length), a leaf of another dtype, or a batched state given to an unbatched step fail here
+    instead of deep inside ``lax.cond``.
     """
+    hint = "; build the state with init() of the same config (a batched state needs jax.vmap)"
     expected_leaves, expected_tree = jax.tree_util.tree_flatten_with_path(expected)
     leaves, tree = jax.tree_util.tree_flatten_with_path(state)
     if expected_tree != tree:
-        raise ValueError(f"{name}: tree structure differs from init's: {tree} vs {expected_tree}")
+        raise ValueError(
+            f"{name}: expected the tree of init's {type(expected).__name__}, got a "
+            f"{type(state).__name__} with another structure: {tree} vs {expected_tree}{hint}"
+        )
     for (path, want), (_, got) in zip(expected_leaves, leaves, strict=True):
         key = name + jax.tree_util.keystr(path)
         if tuple(want.shape) != tuple(np.shape(got)):
-            raise _shape_error(key, tuple(want.shape), tuple(np.shape(got)))
-        if np.dtype(want.dtype) != np.dtype(got.dtype):
-            raise _shape_error(key, np.dtype(want.dtype), np.dtype(got.dtype), what="dtype")
+            raise ValueError(
+                f"{key}: expected shape {tuple(want.shape)}, got {tuple(np.shape(got))}{hint}"
+            )
+        got_dtype = np.dtype(getattr(got, "dtype", None) or np.asarray(got).dtype)
+        if np.dtype(want.dtype) != got_dtype:
+            raise ValueError(f"{key}: expected dtype {np.dtype(want.dtype)}, got {got_dtype}{hint}")

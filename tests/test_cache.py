@@ -4,6 +4,7 @@ Layout (tests/core_helpers.py): primary 4x4 patches with 16x16 depth, a 4x4 wris
 depth, tokens of width 8. N = 5 warmup frames, W = 5, K = 3.
 """
 
+import dataclasses
 import functools
 
 import chex
@@ -23,6 +24,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import depthcache_jax as dc
+from depthcache_jax import compressors
 from depthcache_jax.types import AUX_FULL, AUX_MERGE, MERGING, PROTECTED, WARMUP
 
 CFG = small_config()
@@ -422,3 +424,45 @@ def test_bad_shapes_fail_at_trace_time_naming_the_field(change, field, expected,
         jax.eval_shape(functools.partial(dc.step, CFG), dc.init(CFG), frame)
     message = str(error.value)
     assert field in message and expected in message and actual in message, message
+
+
+def _cast(state, field, dtype):
+    return state.replace(**{field: getattr(state, field).astype(dtype)})
+
+
+@pytest.mark.parametrize(
+    ("make_state", "field", "expected", "actual"),
+    [
+        # A state of another grid (2x2 primary: 4 patches instead of 16).
+        (
+            lambda: dc.init(
+                CFG.replace(views=(dataclasses.replace(CFG.views[0], grid=(2, 2)), CFG.views[1]))
+            ),
+            "state.attention_sum",
+            "(16,)",
+            "(4,)",
+        ),
+        (lambda: dc.init(CFG.replace(num_regions=2)), "state.region_depth", "(4,)", "(3,)"),
+        (lambda: dc.init(CFG.replace(history_len=3)), "state.depth_history", "(5, 16)", "(3, 16)"),
+        (
+            lambda: _cast(dc.init(CFG), "aux_gripper", jnp.float16),
+            "state.aux_gripper",
+            "float32",
+            "float16",
+        ),
+        (lambda: _cast(dc.init(CFG), "phase", jnp.float32), "state.phase", "int32", "float32"),
+        (
+            lambda: jax.tree.map(lambda x: jnp.stack([x, x]), dc.init(CFG)),
+            "state.phase",
+            "()",
+            "(2,)",
+        ),
+        (lambda: compressors.get("identity").init(), "state", "CacheState", "CounterState"),
+    ],
+)
+def test_foreign_state_fails_at_trace_time_naming_the_field(make_state, field, expected, actual):
+    frame = static_episode(CFG, 1)[0]
+    with pytest.raises(ValueError) as error:
+        jax.eval_shape(functools.partial(dc.step, CFG), make_state(), frame)
+    message = str(error.value)
+    assert message.startswith(field) and expected in message and actual in message, message

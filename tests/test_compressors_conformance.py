@@ -247,3 +247,26 @@ def test_bfloat16_tokens_and_a_wrist_view_without_depth(name):
         check_state(expected_state, state)
         as_float32 = reduced.replace(tokens=reduced.tokens.astype(np.float32))
         check_reduced(compressor, frame, as_float32, atol=2e-2)
+
+
+def _foreign_states(name: str):
+    """``(what, state)`` pairs that the step must reject: batched, a leaf of another dtype, a state
+    of another compressor type."""
+    state = make(name).init()
+    yield "batched", jax.tree.map(lambda x: jax.numpy.stack([x, x]), state)
+    leaves, tree = jax.tree.flatten(state)
+    other = np.float16 if np.issubdtype(leaves[0].dtype, np.integer) else np.int16
+    yield "dtype", jax.tree.unflatten(tree, [leaves[0].astype(other), *leaves[1:]])
+    foreign = "depthcache" if type(state) is type(make("identity").init()) else "identity"
+    yield "structure", make(foreign).init()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_step_rejects_a_foreign_state_at_trace_time(name):
+    compressor = make(name)
+    frame = episode()[0]
+    for what, state in _foreign_states(name):
+        with pytest.raises(ValueError, match=r"^state") as error:
+            jax.eval_shape(compressor.step, state, frame)
+        message = str(error.value)
+        assert "expected" in message and "got" in message, (what, message)

@@ -8,7 +8,10 @@ with one ρ keep the same number of tokens and comparisons are at matched ρ.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +19,7 @@ from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
 from depthcache_jax.config import ViewSpec, check_float
-from depthcache_jax.types import Frame, Reduced, check_frame
+from depthcache_jax.types import Frame, Reduced, check_frame, check_state
 
 # Compressor kinds (`Compressor.kind`): which invariants of `Reduced` hold.
 MERGE = "merge"  # every patch is represented: valid sizes of a view sum to its patch count
@@ -82,6 +85,18 @@ class _FrameSpec:
 def check_views_frame(views: tuple[ViewSpec, ...], frame: Frame) -> None:
     """Trace-time check of ``frame`` against ``views`` (same errors as `types.check_frame`)."""
     check_frame(_FrameSpec(views), frame, action_dim=0)
+
+
+@functools.cache
+def _state_spec(init_fn: Callable[[Any], Any], config: Any) -> Any:
+    return jax.eval_shape(functools.partial(init_fn, config))
+
+
+def check_compressor_state(init_fn: Callable[[Any], Any], config: Any, state: Any) -> None:
+    """Trace-time check of ``state`` against ``init_fn(config)``'s tree, shapes and dtypes
+    (`types.check_state`): a state of another compressor, config or batch size fails naming the
+    field."""
+    check_state(_state_spec(init_fn, config), state)
 
 
 def bump(counter: Int[Array, ""]) -> Int[Array, ""]:

@@ -7,6 +7,7 @@ import dataclasses
 from depthcache_jax.compressors.common import (
     CounterState,
     bump,
+    check_compressor_state,
     check_views,
     check_views_frame,
     identity_assignment,
@@ -40,6 +41,7 @@ def init(config: IdentityConfig) -> CounterState:
 def step(config: IdentityConfig, state: CounterState, frame: Frame) -> tuple[Reduced, CounterState]:
     """All N tokens valid, each of size 1, equal to the input token."""
     check_views_frame(config.views, frame)
+    check_compressor_state(init, config, state)
     assignments = tuple(identity_assignment(v) for v in config.views)
     reduced = reduce_views(tuple(frame.tokens), assignments)
     return reduced, CounterState(frame=bump(state.frame))

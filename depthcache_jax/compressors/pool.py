@@ -27,6 +27,7 @@ from jaxtyping import Array, Float, Int
 from depthcache_jax.compressors.common import (
     CounterState,
     bump,
+    check_compressor_state,
     check_retention,
     check_views,
     check_views_frame,
@@ -109,6 +110,7 @@ def view_assignment(
 def step(config: PoolConfig, state: CounterState, frame: Frame) -> tuple[Reduced, CounterState]:
     """Average-pool the chosen 2×2 blocks of every view; other patches pass unchanged."""
     check_views_frame(config.views, frame)
+    check_compressor_state(init, config, state)
     assignments = tuple(
         view_assignment(config, view, tokens, count)
         for view, tokens, count in zip(config.views, frame.tokens, config.blocks_per_view())

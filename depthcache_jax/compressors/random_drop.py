@@ -17,6 +17,7 @@ from flax import struct
 
 from depthcache_jax.compressors.common import (
     bump,
+    check_compressor_state,
     check_retention,
     check_views,
     check_views_frame,
@@ -81,6 +82,7 @@ def step(
 ) -> tuple[Reduced, RandomDropState]:
     """Keep ``⌈ρ·N_v⌉`` uniformly random tokens per view (a fresh subset each frame)."""
     check_views_frame(config.views, frame)
+    check_compressor_state(init, config, state)
     key, draw = jax.random.split(state.key)
     keep = []
     for index, (view, count) in enumerate(zip(config.views, config.keep_per_view())):

@@ -25,6 +25,7 @@ from jaxtyping import Array, Float, Int
 from depthcache_jax.compressors.common import (
     CounterState,
     bump,
+    check_compressor_state,
     check_retention,
     check_views,
     check_views_frame,
@@ -96,6 +97,7 @@ def step(
 ) -> tuple[Reduced, CounterState]:
     """Merge every view to ``⌈ρ·N_v⌉`` tokens by bipartite soft matching, from scratch each frame."""
     check_views_frame(config.views, frame)
+    check_compressor_state(init, config, state)
     assignments = tuple(
         view_assignment(tokens, keep) if keep < view.num_patches else identity_assignment(view)
         for view, tokens, keep in zip(config.views, frame.tokens, config.keep_per_view())
