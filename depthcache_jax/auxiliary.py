@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.matching import merge_rounds
@@ -67,19 +67,24 @@ def aux_transition(
 
 
 def aux_reduce(
-    cfg: DepthCacheConfig, tokens: Float[Array, "N D"], mode: Int[Array, ""]
+    cfg: DepthCacheConfig,
+    tokens: Float[Array, "N D"],
+    mode: Int[Array, ""],
+    excluded: Bool[Array, " N"] | None = None,
 ) -> Int[Array, " N"]:
     """The wrist view's topology for this frame: identity in Full-View, a uniform merge in Merge.
 
     Merge removes ``⌊aux_merge_ratio · N⌋`` tokens by bipartite soft matching over the whole view
-    (one region, no protection), in as many rounds as the ratio needs.
+    (one region, no protection), in as many rounds as the ratio needs. ``excluded`` patches (the
+    non-finite tokens, see `depthcache_jax.sanitize`) take no part: they stay their own tokens.
     """
     num = tokens.shape[0]
     identity = jnp.arange(num, dtype=jnp.int32)
     wanted = jnp.full((1,), int(cfg.aux_merge_ratio * num + 1e-4), jnp.int32)
+    excluded = jnp.zeros((num,), bool) if excluded is None else excluded
 
     def merge():
-        region = jnp.zeros((num,), jnp.int32)
+        region = jnp.where(excluded, -1, 0).astype(jnp.int32)
         return merge_rounds(tokens, identity, region, wanted, cfg.aux_rounds)[0]
 
     # At batch 1 the Full-View branch costs nothing; under vmap both run and one is selected.

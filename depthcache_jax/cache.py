@@ -20,6 +20,7 @@ from depthcache_jax.depth import edge_strength, patch_depth
 from depthcache_jax.matching import merge_rounds, reduce_views
 from depthcache_jax.partition import partition
 from depthcache_jax.protection import protection_set
+from depthcache_jax.sanitize import rejoin, sanitize_views, split_out
 from depthcache_jax.schedule import (
     moving_patches,
     push_history,
@@ -30,6 +31,7 @@ from depthcache_jax.schedule import (
 from depthcache_jax.types import (
     AUX_FULL,
     MERGING,
+    PROTECTED,
     WARMUP,
     CacheState,
     Frame,
@@ -81,6 +83,7 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         aux_gripper=jnp.zeros((), jnp.float32),
         reinit_count=i32(),
         restore_count=i32(),
+        nonfinite_count=i32(),
     )
 
 
@@ -107,13 +110,14 @@ def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
         aux_mode=state.aux_mode,
         aux_gripper=state.aux_gripper,
         restore_count=state.restore_count,
+        nonfinite_count=state.nonfinite_count,
         reinit_count=_bump(state.reinit_count),
     )
 
 
 def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
     """Accumulate attention; after the N-th frame build P, the regions and their targets (t0)."""
-    attention, depth, known, steady, edge, _, _, _ = signals
+    attention, depth, known, steady, edge, _, _, _, _ = signals
     waiting = state.replace(
         warmup_count=state.warmup_count + 1, attention_sum=state.attention_sum + attention
     )
@@ -150,8 +154,13 @@ def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
 
 
 def _merging_step(cfg, state: CacheState, signals) -> CacheState:
-    """Restore moving regions (eq. (3)), add this frame's merges (eq. (2)), or re-init (eq. (4))."""
-    _, depth, _, steady, _, moving, tokens, carrying = signals
+    """Restore moving regions (eq. (3)), add this frame's merges (eq. (2)), or re-init (eq. (4)).
+
+    Non-finite tokens (``bad``, see `depthcache_jax.sanitize`) sit out this frame's matching: they
+    are split out of their groups, the finite members merge as usual, and the carried topology
+    takes them back into their groups afterwards.
+    """
+    _, depth, _, steady, _, moving, tokens, bad, carrying = signals
     slots = cfg.num_slots
     identity = jnp.arange(cfg.primary.num_patches, dtype=jnp.int32)
     if cfg.use_restore:
@@ -166,7 +175,10 @@ def _merging_step(cfg, state: CacheState, signals) -> CacheState:
         advance = jnp.full_like(advance, cfg.merge_window)
     progress = jnp.where(restore, 0, advance).astype(jnp.int32)
     wanted = scheduled_merges(state.region_target, progress, cfg.merge_window) - merged
-    assignment, made = merge_rounds(tokens, assignment, state.region, wanted, cfg.rounds)
+    split, new_rep = split_out(assignment, bad)
+    region = jnp.where(bad, PROTECTED, state.region)
+    matched, made = merge_rounds(tokens, split, region, wanted, cfg.rounds)
+    assignment = rejoin(assignment, matched, bad, new_rep)
     stepped = state.replace(
         region_progress=progress,
         region_merged=(merged + made).astype(jnp.int32),
@@ -206,7 +218,9 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
     check_state(state_spec(cfg), state)
     index = cfg.primary_index
     view = cfg.primary
-    tokens = frame.tokens[index]
+    # Non-finite tokens: replaced, never merged, counted (see `depthcache_jax.sanitize`).
+    clean, bad, num_bad = sanitize_views(tuple(frame.tokens))
+    tokens = clean[index]
     raw_depth = frame.depth[index]
     depth, known, fraction = patch_depth(
         raw_depth, view.grid, cfg.depth_reduce, cfg.min_valid_fraction
@@ -224,7 +238,7 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
     moving = moving_patches(history, history_valid, cfg.static_eps)
     carrying = jnp.asarray(frame.carrying, bool)
     state = state.replace(depth_history=history, history_valid=history_valid, history_head=head)
-    signals = (attention, depth, known, steady, edge, moving, tokens, carrying)
+    signals = (attention, depth, known, steady, edge, moving, tokens, bad[index], carrying)
     state = jax.lax.cond(
         state.phase == WARMUP,
         lambda s: _warmup_step(cfg, s, signals),
@@ -238,13 +252,21 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
             cfg, state.aux_mode, state.aux_gripper, frame.actions
         )
     assignments = []
-    for position, (spec, view_tokens) in enumerate(zip(cfg.views, frame.tokens, strict=True)):
+    for position, (spec, view_tokens) in enumerate(zip(cfg.views, clean, strict=True)):
+        identity = jnp.arange(spec.num_patches, dtype=jnp.int32)
         if position == index:
-            assignments.append(state.assignment)
+            # The carried topology keeps non-finite patches in their groups (`sanitize.rejoin`);
+            # this frame's output takes them out.
+            assignments.append(split_out(state.assignment, bad[index])[0])
         elif cfg.use_auxiliary:
-            assignments.append(aux_reduce(cfg, view_tokens, aux_mode))
+            assignments.append(aux_reduce(cfg, view_tokens, aux_mode, bad[position]))
         else:
-            assignments.append(jnp.arange(spec.num_patches, dtype=jnp.int32))
-    reduced = reduce_views(tuple(frame.tokens), tuple(assignments))
-    state = state.replace(aux_mode=aux_mode, aux_gripper=aux_gripper, frame=_bump(state.frame))
+            assignments.append(identity)
+    reduced = reduce_views(clean, tuple(assignments), num_nonfinite=num_bad)
+    state = state.replace(
+        aux_mode=aux_mode,
+        aux_gripper=aux_gripper,
+        frame=_bump(state.frame),
+        nonfinite_count=_bump(state.nonfinite_count, num_bad),
+    )
     return reduced, state

@@ -141,12 +141,16 @@ def merge_rounds(
 
 
 def reduce_views(
-    tokens: tuple[Float[Array, "N_v D"], ...], assignments: tuple[Int[Array, " N_v"], ...]
+    tokens: tuple[Float[Array, "N_v D"], ...],
+    assignments: tuple[Int[Array, " N_v"], ...],
+    num_nonfinite: Int[Array, ""] | int = 0,
 ):
     """Builds a `Reduced` over all views from each view's tokens and (view-local) topology.
 
     Slot ``offset_v + i`` holds view v's token represented by its patch ``i``. Output tokens keep
-    the input dtype (means are computed in float32).
+    the input dtype (means are computed in float32). ``num_nonfinite`` is the count of non-finite
+    input tokens the caller replaced (`depthcache_jax.sanitize`), reported as
+    `Reduced.num_nonfinite`.
     """
     from depthcache_jax.types import Reduced  # local: types imports nothing from here
 
@@ -169,4 +173,5 @@ def reduce_views(
         sizes=sizes.astype(jnp.int32),
         num_tokens=mask.sum().astype(jnp.int32),
         assignment=jnp.concatenate(globals_).astype(jnp.int32),
+        num_nonfinite=jnp.asarray(num_nonfinite, jnp.int32),
     )

@@ -37,7 +37,9 @@ class Frame:
     """One control step's input to a compressor.
 
     Attributes:
-      tokens: tuple, one ``[N_v, D]`` float array per view in camera order.
+      tokens: tuple, one ``[N_v, D]`` float array per view in camera order. A token with a NaN or
+        inf entry is allowed: every compressor replaces it, never merges it and counts it
+        (`Reduced.num_nonfinite`; see `depthcache_jax.sanitize`).
       depth: tuple, one ``[H, W]`` metric depth map per view (metres, z-depth) at pixel resolution, or
         ``None`` for an auxiliary view without depth. Invalid pixels (0, negative, NaN, inf) are
         allowed and treated as holes.
@@ -74,6 +76,9 @@ class Reduced:
       assignment: ``[N]`` int32, for each input patch the slot of the output token it belongs to
         (the merge topology, for visualisation and checks); -1 for a patch a dropping compressor
         removed.
+      num_nonfinite: int32 scalar, input tokens of this frame with a NaN or inf entry. Each was
+        replaced by the mean of its view's finite tokens and is its own output token (never merged;
+        see `depthcache_jax.sanitize`).
     """
 
     tokens: jax.Array
@@ -82,6 +87,7 @@ class Reduced:
     sizes: jax.Array
     num_tokens: jax.Array
     assignment: jax.Array
+    num_nonfinite: jax.Array
 
 
 @struct.dataclass
@@ -117,6 +123,8 @@ class CacheState:
         chunk seen); 0 (neutral, what an all-zero start-of-episode chunk carries) before any.
       reinit_count: int32 scalar, re-initializations so far (saturating; diagnostics).
       restore_count: int32 scalar, region restores so far (saturating; diagnostics).
+      nonfinite_count: int32 scalar, non-finite input tokens seen so far, all views (saturating;
+        diagnostics; see `depthcache_jax.sanitize`).
     """
 
     phase: jax.Array
@@ -142,6 +150,7 @@ class CacheState:
     aux_gripper: jax.Array
     reinit_count: jax.Array
     restore_count: jax.Array
+    nonfinite_count: jax.Array
 
 
 # ---- trace-time validation -------------------------------------------------------------------------

@@ -101,6 +101,37 @@ def fake_episode(
     return [fake_frame(views, rng, t, bad_depth) for t in range(length)]
 
 
+def sanitized(tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy reference of `sanitize.sanitize_tokens` (float64): ``(clean tokens, non-finite rows)``;
+    a non-finite token becomes the mean of the view's finite tokens (zeros if none is finite)."""
+    tokens = np.asarray(tokens, np.float64)
+    bad = ~np.isfinite(tokens).all(axis=-1)
+    fill = tokens[~bad].mean(axis=0) if (~bad).any() else np.zeros(tokens.shape[-1])
+    return np.where(bad[:, None], fill, tokens), bad
+
+
+def with_nonfinite_tokens(frames: list[Frame], seed: int = 0) -> list[Frame]:
+    """``frames`` with tokens broken as a bad encoder or a corrupted frame breaks them: one NaN
+    entry, a whole token of inf or -inf, several tokens of one view, and (in frame 3) every token
+    of the wrist view; frame 0 stays clean."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for t, frame in enumerate(frames):
+        tokens = [np.array(x) for x in frame.tokens]
+        if t == 3:
+            tokens[1][:] = np.nan
+        if t > 0:
+            view = t % len(tokens)
+            patches = rng.choice(tokens[view].shape[0], size=1 + t % 3, replace=False)
+            for n, patch in enumerate(patches):
+                if n == 0:
+                    tokens[view][patch, rng.integers(tokens[view].shape[1])] = np.nan
+                else:
+                    tokens[view][patch, :] = np.inf if n == 1 else -np.inf
+        out.append(frame.replace(tokens=tuple(jnp.asarray(x) for x in tokens)))
+    return out
+
+
 def stack(trees):
     """Stacks a list of pytrees along a new leading axis (for ``vmap`` and ``lax.scan``)."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)

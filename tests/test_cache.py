@@ -466,3 +466,50 @@ def test_foreign_state_fails_at_trace_time_naming_the_field(make_state, field, e
         jax.eval_shape(functools.partial(dc.step, CFG), make_state(), frame)
     message = str(error.value)
     assert message.startswith(field) and expected in message and actual in message, message
+
+
+# ---- non-finite tokens (depthcache_jax.sanitize) ----------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["member", "representative"])
+def test_a_nonfinite_token_is_never_merged_and_leaves_no_trace(which):
+    """Converged (no merges left to add), wrist in Merge: one NaN entry in a merged primary patch
+    and an inf wrist token. The NaN patch leaves its group for this frame (its own token, holding
+    the mean of the view's finite tokens), the rest of the group is the mean of its finite members,
+    the wrist stays merged, and the next state is the clean run's but for the counter."""
+    steps = CFG.warmup_frames + CFG.merge_window + 1
+    frames = static_episode(CFG, steps, actions=transit_chunk(CFG))
+    clean = run(CFG, frames)
+    reduced, state = clean[-1]
+    before = clean[-2][1]
+    assignment = np.asarray(before.assignment)
+    np.testing.assert_array_equal(state.assignment, assignment)  # converged
+    sizes = np.bincount(assignment, minlength=P)
+    rep = int(np.flatnonzero(sizes >= 2)[0])
+    members = np.flatnonzero(assignment == rep)
+    bad = rep if which == "representative" else int(members[members != rep][0])
+    tokens = [np.array(t) for t in frames[-1].tokens]
+    tokens[0][bad, 3] = np.nan
+    tokens[1][5, :] = np.inf
+    broken = frames[-1].replace(tokens=tuple(jnp.asarray(t) for t in tokens))
+    out, after = jitted(CFG)(before, broken)
+
+    assert int(out.num_nonfinite) == 2 and int(after.nonfinite_count) == 2
+    assert np.isfinite(np.asarray(out.tokens)).all()
+    assert int(out.num_tokens) == int(reduced.num_tokens) + 1  # only the NaN patch split out
+    out_assignment, out_sizes = np.asarray(out.assignment), np.asarray(out.sizes)
+    finite = np.delete(tokens[0], bad, axis=0)
+    assert out_assignment[bad] == bad and out_sizes[bad] == 1
+    np.testing.assert_allclose(out.tokens[bad], finite.mean(0), rtol=1e-5, atol=1e-6)
+    rest = members[members != bad]
+    slot = int(out_assignment[rest[0]])
+    assert slot == (rep if which == "member" else rest.min())
+    np.testing.assert_array_equal(out_assignment[rest], slot)
+    np.testing.assert_allclose(out.tokens[slot], tokens[0][rest].mean(0), rtol=1e-5, atol=1e-6)
+    # Wrist: still the Merge state's count; the inf token is its own token.
+    wrist = slice(CFG.view_offsets[1], None)
+    assert int(after.aux_mode) == AUX_MERGE
+    assert int(np.asarray(out.mask)[wrist].sum()) == int(np.asarray(reduced.mask)[wrist].sum())
+    assert out_assignment[CFG.view_offsets[1] + 5] == CFG.view_offsets[1] + 5
+    # No trace in the carried state.
+    chex.assert_trees_all_equal(after.replace(nonfinite_count=state.nonfinite_count), state)

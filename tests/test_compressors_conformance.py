@@ -89,23 +89,34 @@ def check_reduced(compressor: compressors.Compressor, frame, reduced, atol: floa
     mask = np.asarray(reduced.mask)
     sizes = np.asarray(reduced.sizes)
     assignment = np.asarray(reduced.assignment)
-    inputs = np.concatenate([np.asarray(t, np.float64) for t in frame.tokens])
+    # Non-finite tokens are replaced before anything else (`sanitize`): compare with the reference.
+    clean = [fakes.sanitized(t) for t in frame.tokens]
+    inputs = np.concatenate([tokens for tokens, _ in clean])
+    bad = np.concatenate([rows for _, rows in clean])
     dim = VIEWS[0].token_dim
     assert tokens.shape == (NUM, dim) and tokens.dtype == np.float32
     assert mask.shape == (NUM,) and mask.dtype == np.bool_
     for field in (reduced.positions, reduced.sizes, reduced.assignment):
         assert field.shape == (NUM,) and field.dtype == np.int32
     assert reduced.num_tokens.shape == () and reduced.num_tokens.dtype == np.int32
+    assert reduced.num_nonfinite.shape == () and reduced.num_nonfinite.dtype == np.int32
+    assert int(reduced.num_nonfinite) == bad.sum()
     np.testing.assert_array_equal(reduced.positions, np.arange(NUM))
     assert int(reduced.num_tokens) == mask.sum() >= 1
     assert np.all(np.isfinite(tokens))
     assert np.all(tokens[~mask] == 0) and np.all(sizes[~mask] == 0) and np.all(sizes[mask] >= 1)
     np.testing.assert_array_equal(assignment[mask], np.flatnonzero(mask))
     offsets = np.cumsum([0] + [v.num_patches for v in VIEWS])
+    # A non-finite token is never merged: it is its own token of size 1 (or dropped).
+    kept_bad = bad & mask
+    np.testing.assert_array_equal(sizes[kept_bad], 1)
+    np.testing.assert_array_equal(assignment[bad & (assignment >= 0)], np.flatnonzero(kept_bad))
     if compressor.kind == compressors.DROP:
         assert set(np.unique(assignment[~mask])) <= {compressors.DROPPED}
         np.testing.assert_array_equal(sizes[mask], 1)
-        np.testing.assert_allclose(tokens[mask], inputs[mask], rtol=0, atol=0)
+        np.testing.assert_allclose(
+            tokens[mask], inputs[mask], rtol=0, atol=atol if bad.any() else 0
+        )
         return
     for start, stop in zip(offsets[:-1], offsets[1:]):
         view_assignment = assignment[start:stop]
@@ -270,3 +281,30 @@ def test_step_rejects_a_foreign_state_at_trace_time(name):
             jax.eval_shape(compressor.step, state, frame)
         message = str(error.value)
         assert "expected" in message and "got" in message, (what, message)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_nonfinite_tokens_are_replaced_never_merged_and_counted(name):
+    """A NaN entry, inf/-inf tokens, a whole wrist view of NaN: outputs and state stay finite,
+    `Reduced.num_nonfinite` counts them, each is its own token holding the view mean of the finite
+    tokens (`check_reduced`), and the state evolves as on the clean episode wherever tokens do
+    not enter it (DepthCache: the wrist machine, the depth-driven cycle)."""
+    compressor = make(name)
+    clean_frames = episode()
+    frames = fakes.with_nonfinite_tokens(list(clean_frames))
+    outputs, state = run_loop(name, frames)
+    counts = []
+    for frame, reduced in zip(frames, outputs):
+        check_reduced(compressor, frame, reduced)
+        counts.append(int(reduced.num_nonfinite))
+    expected = [sum(int(fakes.sanitized(t)[1].sum()) for t in f.tokens) for f in frames]
+    assert counts == expected and sum(counts) > 16
+    for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]:
+        leaf = np.asarray(leaf)
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf)), f"state{jax.tree_util.keystr(path)} not finite"
+    if hasattr(state, "nonfinite_count"):
+        assert int(state.nonfinite_count) == sum(counts)
+        _, clean_state = run_loop(name, clean_frames)
+        for field in ("aux_mode", "aux_gripper", "phase", "reinit_count", "restore_count"):
+            np.testing.assert_array_equal(getattr(state, field), getattr(clean_state, field), field)

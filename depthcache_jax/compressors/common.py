@@ -126,7 +126,9 @@ def identity_assignment(view: ViewSpec) -> Int[Array, " N_v"]:
 
 
 def drop_reduced(
-    tokens: tuple[Float[Array, "N_v D"], ...], keep: tuple[Bool[Array, " N_v"], ...]
+    tokens: tuple[Float[Array, "N_v D"], ...],
+    keep: tuple[Bool[Array, " N_v"], ...],
+    num_nonfinite: Int[Array, ""] | int = 0,
 ) -> Reduced:
     """A drop-kind `Reduced`: kept patches pass unchanged, dropped patches vanish.
 
@@ -150,4 +152,5 @@ def drop_reduced(
         sizes=mask.astype(jnp.int32),
         num_tokens=mask.sum().astype(jnp.int32),
         assignment=jnp.where(mask, slots, DROPPED).astype(jnp.int32),
+        num_nonfinite=jnp.asarray(num_nonfinite, jnp.int32),
     )

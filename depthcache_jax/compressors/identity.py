@@ -15,6 +15,7 @@ from depthcache_jax.compressors.common import (
 )
 from depthcache_jax.config import ViewSpec, pi05_views, set_fields
 from depthcache_jax.matching import reduce_views
+from depthcache_jax.sanitize import sanitize_views
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -39,9 +40,11 @@ def init(config: IdentityConfig) -> CounterState:
 
 
 def step(config: IdentityConfig, state: CounterState, frame: Frame) -> tuple[Reduced, CounterState]:
-    """All N tokens valid, each of size 1, equal to the input token."""
+    """All N tokens valid, each of size 1, equal to the input token (a non-finite one replaced,
+    see `depthcache_jax.sanitize`)."""
     check_views_frame(config.views, frame)
     check_compressor_state(init, config, state)
+    tokens, _, num_bad = sanitize_views(tuple(frame.tokens))
     assignments = tuple(identity_assignment(v) for v in config.views)
-    reduced = reduce_views(tuple(frame.tokens), assignments)
+    reduced = reduce_views(tokens, assignments, num_nonfinite=num_bad)
     return reduced, CounterState(frame=bump(state.frame))

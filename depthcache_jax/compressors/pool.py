@@ -22,7 +22,7 @@ from typing import Literal
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from depthcache_jax.compressors.common import (
     CounterState,
@@ -36,6 +36,7 @@ from depthcache_jax.compressors.common import (
 )
 from depthcache_jax.config import ViewSpec, check_choice, pi05_views, set_fields
 from depthcache_jax.matching import reduce_views
+from depthcache_jax.sanitize import sanitize_views
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -86,23 +87,34 @@ def init(config: PoolConfig) -> CounterState:
 
 
 def view_assignment(
-    config: PoolConfig, view: ViewSpec, tokens: Float[Array, "N_v D"], count: int
+    config: PoolConfig,
+    view: ViewSpec,
+    tokens: Float[Array, "N_v D"],
+    count: int,
+    excluded: Bool[Array, " N_v"] | None = None,
 ) -> Int[Array, " N_v"]:
-    """View-local topology: the patches of the chosen blocks map to the block's top-left patch."""
+    """View-local topology: the patches of the chosen blocks map to the block's top-left patch.
+
+    A block with an ``excluded`` patch (a non-finite token, `depthcache_jax.sanitize`) is never
+    pooled; with ``"variance"`` order the next-best block is pooled instead.
+    """
     identity = jnp.arange(view.num_patches, dtype=jnp.int32)
     members = block_members(view.grid)
     if count == 0:
         return identity
+    blocked = (
+        jnp.zeros(members.shape[0], bool) if excluded is None else excluded[members].any(axis=1)
+    )
     if config.block_order == "spread":
         chosen = np.zeros(members.shape[0], bool)
         chosen[(np.arange(count) * members.shape[0]) // count] = True
-        chosen = jnp.asarray(chosen)
+        chosen = jnp.asarray(chosen) & ~blocked
     else:
         block = tokens.astype(jnp.float32)[members]  # [B, 4, D]
         spread = jnp.sum((block - block.mean(axis=1, keepdims=True)) ** 2, axis=(1, 2)) / 4.0
-        spread = jnp.nan_to_num(spread, nan=jnp.inf)
+        spread = jnp.where(blocked, jnp.inf, jnp.nan_to_num(spread, nan=jnp.inf))
         rank = jnp.argsort(jnp.argsort(spread, stable=True), stable=True)
-        chosen = rank < count
+        chosen = (rank < count) & ~blocked
     target = jnp.where(chosen[:, None], members[:, :1], members)
     return identity.at[members.reshape(-1)].set(target.reshape(-1).astype(jnp.int32))
 
@@ -111,9 +123,12 @@ def step(config: PoolConfig, state: CounterState, frame: Frame) -> tuple[Reduced
     """Average-pool the chosen 2×2 blocks of every view; other patches pass unchanged."""
     check_views_frame(config.views, frame)
     check_compressor_state(init, config, state)
+    tokens, bad, num_bad = sanitize_views(tuple(frame.tokens))
     assignments = tuple(
-        view_assignment(config, view, tokens, count)
-        for view, tokens, count in zip(config.views, frame.tokens, config.blocks_per_view())
+        view_assignment(config, view, view_tokens, count, excluded)
+        for view, view_tokens, excluded, count in zip(
+            config.views, tokens, bad, config.blocks_per_view()
+        )
     )
-    reduced = reduce_views(tuple(frame.tokens), assignments)
+    reduced = reduce_views(tokens, assignments, num_nonfinite=num_bad)
     return reduced, CounterState(frame=bump(state.frame))

@@ -25,6 +25,7 @@ from depthcache_jax.compressors.common import (
     kept_count,
 )
 from depthcache_jax.config import ViewSpec, check_int, pi05_views, set_fields
+from depthcache_jax.sanitize import sanitize_views
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -90,5 +91,6 @@ def step(
         noise = jax.random.uniform(jax.random.fold_in(draw, index), (view.num_patches,))
         rank = jnp.argsort(jnp.argsort(noise))
         keep.append(rank < count)
-    reduced = drop_reduced(tuple(frame.tokens), tuple(keep))
+    tokens, _, num_bad = sanitize_views(tuple(frame.tokens))
+    reduced = drop_reduced(tokens, tuple(keep), num_nonfinite=num_bad)
     return reduced, RandomDropState(key=key, frame=bump(state.frame))

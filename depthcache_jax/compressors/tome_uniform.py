@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from depthcache_jax.compressors.common import (
     CounterState,
@@ -35,6 +35,7 @@ from depthcache_jax.compressors.common import (
 )
 from depthcache_jax.config import ViewSpec, pi05_views, set_fields
 from depthcache_jax.matching import merge_rounds, reduce_views
+from depthcache_jax.sanitize import sanitize_views
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -79,14 +80,22 @@ def init(config: ToMeUniformConfig) -> CounterState:
     return init_counter()
 
 
-def view_assignment(tokens: Float[Array, "N_v D"], keep: int) -> Int[Array, " N_v"]:
-    """The view-local topology after merging ``tokens [N_v, D]`` down to ``keep`` tokens."""
+def view_assignment(
+    tokens: Float[Array, "N_v D"], keep: int, excluded: Bool[Array, " N_v"] | None = None
+) -> Int[Array, " N_v"]:
+    """The view-local topology after merging ``tokens [N_v, D]`` down to ``keep`` tokens.
+
+    ``excluded`` patches (non-finite tokens, `depthcache_jax.sanitize`) are never merged; the view
+    then keeps more than ``keep`` when the others cannot make up the merges.
+    """
     num = tokens.shape[0]
     rounds = rounds_needed(num, keep)
     identity = jnp.arange(num, dtype=jnp.int32)
     if rounds == 0:
         return identity
     region = jnp.zeros((num,), jnp.int32)
+    if excluded is not None:
+        region = jnp.where(excluded, -1, region)
     wanted = jnp.full((1,), num - keep, jnp.int32)
     assignment, _ = merge_rounds(tokens, identity, region, wanted, rounds)
     return assignment
@@ -98,9 +107,14 @@ def step(
     """Merge every view to ``⌈ρ·N_v⌉`` tokens by bipartite soft matching, from scratch each frame."""
     check_views_frame(config.views, frame)
     check_compressor_state(init, config, state)
+    tokens, bad, num_bad = sanitize_views(tuple(frame.tokens))
     assignments = tuple(
-        view_assignment(tokens, keep) if keep < view.num_patches else identity_assignment(view)
-        for view, tokens, keep in zip(config.views, frame.tokens, config.keep_per_view())
+        view_assignment(view_tokens, keep, excluded)
+        if keep < view.num_patches
+        else identity_assignment(view)
+        for view, view_tokens, excluded, keep in zip(
+            config.views, tokens, bad, config.keep_per_view()
+        )
     )
-    reduced = reduce_views(tuple(frame.tokens), assignments)
+    reduced = reduce_views(tokens, assignments, num_nonfinite=num_bad)
     return reduced, CounterState(frame=bump(state.frame))
