@@ -15,7 +15,8 @@ compressors. The sampling noise is drawn from the same keys as
 `rollout`'s, so on the same inputs both paths give the same actions up to float rounding.
 
 Reported per run (`DeployStats`): compiles per piece and bucket, the cost of reading the count on
-the host, the padding waste Σ(bucket − count)/Σ bucket, and per-call latencies.
+the host, the padding waste Σ(bucket − count)/Σ bucket, per-call latencies, and the non-finite image
+tokens the compressor replaced (`Reduced.num_nonfinite`, read in the same transfer as the count).
 
 Example:
   >>> records, stats = run_deployment(cfg, params, text, jax.random.key(0))  # doctest: +SKIP
@@ -186,6 +187,7 @@ class DeployStats:
 
     Attributes:
       counts: valid tokens the compressor produced.
+      nonfinite: non-finite image tokens the compressor replaced (`Reduced.num_nonfinite`).
       buckets: the capacity the model ran on.
       observe_ms / compress_ms / read_ms / model_ms / physics_ms / total_ms: wall time of render +
         encode, the compressor step, reading the count on the host (after the compressor finished:
@@ -196,6 +198,7 @@ class DeployStats:
     """
 
     counts: list[int] = dataclasses.field(default_factory=list)
+    nonfinite: list[int] = dataclasses.field(default_factory=list)
     buckets: list[int] = dataclasses.field(default_factory=list)
     observe_ms: list[float] = dataclasses.field(default_factory=list)
     compress_ms: list[float] = dataclasses.field(default_factory=list)
@@ -222,6 +225,8 @@ class DeployStats:
         return {
             "calls": len(self.counts),
             "tokens_mean": float(np.mean(self.counts)) if self.counts else float("nan"),
+            "nonfinite_tokens": int(sum(self.nonfinite)),
+            "calls_with_nonfinite": int(sum(1 for n in self.nonfinite if n)),
             "buckets_used": sorted(set(self.buckets)),
             "model_compiles": sum(v for k, v in self.traces.items() if k.startswith("act_compact")),
             "traces": dict(self.traces),
@@ -254,7 +259,8 @@ def deploy_step(
 
     Returns:
       ``(next loop state, record, extras)``; ``extras`` holds this call's ``reduced``,
-      ``compressor_state`` (after the step), ``rgb`` and ``bucket`` for figures.
+      ``compressor_state`` (after the step), ``rgb``, ``bucket`` and ``nonfinite`` (the count of
+      replaced non-finite tokens) for figures and reports.
     """
     compiles_before = dict(BACKEND_COMPILES)
     start = time.perf_counter()
@@ -262,7 +268,8 @@ def deploy_step(
     observed = time.perf_counter()
     reduced, compressor_state = jax.block_until_ready(compress(cfg, loop.compressor, frame))
     compressed = time.perf_counter()
-    count = int(reduced.num_tokens)  # the one host sync the bucket choice needs
+    # The one host sync the bucket choice needs (the non-finite count rides along).
+    count, nonfinite = (int(x) for x in jax.device_get((reduced.num_tokens, reduced.num_nonfinite)))
     read = time.perf_counter()
     bucket = select_bucket(count, buckets)
     chunk, attention, kept, used = jax.block_until_ready(
@@ -274,6 +281,7 @@ def deploy_step(
     )
     if stats is not None:
         stats.counts.append(count)
+        stats.nonfinite.append(nonfinite)
         stats.buckets.append(bucket)
         stats.observe_ms.append((observed - start) * 1e3)
         stats.compress_ms.append((compressed - observed) * 1e3)
@@ -288,6 +296,7 @@ def deploy_step(
         "compressor_state": compressor_state,
         "rgb": rgb,
         "bucket": bucket,
+        "nonfinite": nonfinite,
     }
     return loop_next, record, extras
 
