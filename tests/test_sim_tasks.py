@@ -196,6 +196,26 @@ def test_random_bad_actions_keep_state_finite(step_fn, episodes, action):
     assert (ctrl[4:6] >= 0).all() and (ctrl[4:6] <= sim.scene.FINGER_MAX + 1e-6).all()
 
 
+@pytest.mark.parametrize("shape", [(6,), (8,), (10, 7), ()])
+def test_wrong_action_shape_fails_at_trace_time_naming_action(tasks, shape):
+    task = tasks["pick_place"]
+    state = jax.eval_shape(task.reset, jax.random.key(0))
+    with pytest.raises(ValueError) as error:
+        jax.eval_shape(task.step, state, jnp.zeros(shape))
+    message = str(error.value)
+    assert "action" in message and "(7,)" in message and str(shape) in message, message
+
+
+def test_importing_sim_prints_no_warp_message():
+    """MJX's 'Failed to import warp' (an optional backend we never use) stays out of the output."""
+    import subprocess
+    import sys
+
+    code = "import depthcache_jax.sim, mujoco.mjx; print('imported')"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "imported" and "warp" not in done.stderr.lower(), done
+
+
 def test_sanitize_action():
     action, nan = controller.sanitize_action(jnp.array([jnp.nan, 2.0, -3.0, 0.5, jnp.inf, 0, 0]))
     np.testing.assert_allclose(np.asarray(action), [0, 1, -1, 0.5, 1, 0, 0])

@@ -14,11 +14,32 @@ Cameras, in observation order: ``third_person`` (static) and ``wrist`` (on the h
 z-depth in metres along the optical axis. See `controller` for the action scaling.
 """
 
-from depthcache_jax.sim.controller import ACTION_DIM, POS_SCALE, YAW_SCALE
-from depthcache_jax.sim.experts import expert, rollout_expert
-from depthcache_jax.sim.render import SensorModel, apply_sensor, camera_rays, render
-from depthcache_jax.sim.scene import CAMERAS, CUBE_COLORS, Scene, load_scene
-from depthcache_jax.sim.tasks import TASK_NAMES, EnvState, Observation, Task, make
+import contextlib
+import io
+
+
+def _import_mjx_quietly() -> None:
+    """Imports ``mujoco.mjx`` without its ``Failed to import warp`` / ``mujoco_warp`` lines.
+
+    MJX prints them (to stdout, with ``print``) whenever the optional NVIDIA Warp backend is not
+    installed; we never use that backend, so on every import they only look like an error. Any
+    other line MJX prints still goes through.
+    """
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        import mujoco.mjx  # noqa: F401
+    for line in buffer.getvalue().splitlines():
+        if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
+            print(line)
+
+
+_import_mjx_quietly()
+
+from depthcache_jax.sim.controller import ACTION_DIM, POS_SCALE, YAW_SCALE  # noqa: E402
+from depthcache_jax.sim.experts import expert, rollout_expert  # noqa: E402
+from depthcache_jax.sim.render import SensorModel, apply_sensor, camera_rays, render  # noqa: E402
+from depthcache_jax.sim.scene import CAMERAS, CUBE_COLORS, Scene, load_scene  # noqa: E402
+from depthcache_jax.sim.tasks import TASK_NAMES, EnvState, Observation, Task, make  # noqa: E402
 
 __all__ = [
     "ACTION_DIM",

@@ -239,6 +239,28 @@ def _perturb(scene: Scene, state: EnvState) -> EnvState:
     return state.replace(data=data.replace(qpos=qpos, qvel=qvel), pushed=state.pushed | fire)
 
 
+def check_action(action) -> Float[Array, "7"]:
+    """``action`` as an array after checking its shape ``(7,)`` and a numeric dtype (trace time).
+
+    A wrong shape would otherwise fail deep inside the controller ("cannot reshape array of shape
+    (6,)"); an action chunk ``[H, 7]`` must be executed one action at a time.
+    """
+    shape = tuple(np.shape(action))
+    expected = (controller.ACTION_DIM,)
+    if shape != expected:
+        raise ValueError(
+            f"task.step: action: expected shape {expected} (dx, dy, dz, droll, dpitch, dyaw, "
+            f"gripper), got {shape}; execute an [H, {controller.ACTION_DIM}] chunk one action at "
+            "a time"
+        )
+    action = jnp.asarray(action)
+    if not (
+        jnp.issubdtype(action.dtype, jnp.floating) or jnp.issubdtype(action.dtype, jnp.integer)
+    ):
+        raise ValueError(f"task.step: action: expected a float dtype, got {action.dtype}")
+    return action
+
+
 def step_state(scene: Scene, state: EnvState, action: Float[Array, "7"]) -> EnvState:
     """One control step (see `depthcache_jax.sim.controller` for the action semantics)."""
     data = controller.control_step(scene.mjx_model, state.data, action, scene.n_substeps)
@@ -370,8 +392,12 @@ class Task:
         return reset_state(self.scene, key, self.plan_obj, self.plan_dest, self.perturb)
 
     def step(self, state: EnvState, action: Float[Array, "7"]) -> EnvState:
-        """One control step with a LIBERO-style ``[7]`` action (NaN → no change, clipped to ±1)."""
-        return step_state(self.scene, state, action)
+        """One control step with a LIBERO-style ``[7]`` action (NaN → no change, clipped to ±1).
+
+        Raises:
+          ValueError: at trace time, if ``action`` is not a numeric array of shape ``(7,)``.
+        """
+        return step_state(self.scene, state, check_action(action))
 
     def observe(self, state: EnvState) -> Observation:
         """Render both cameras at `resolution` and read proprioception."""
