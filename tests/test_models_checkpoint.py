@@ -77,6 +77,26 @@ def test_unreadable_checkpoint_names_the_directory(tmp_path):
         models.load_openpi_params(tmp_path, CONFIG)
 
 
+def test_missing_path_and_empty_folder_say_so(tmp_path):
+    missing = tmp_path / "nowhere"
+    with pytest.raises(
+        models.CheckpointError, match=r"nowhere: the checkpoint path does not exist"
+    ):
+        models.load_openpi_params(missing, CONFIG)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(
+        models.CheckpointError, match=r"empty: the folder is empty, it holds no orbax"
+    ):
+        models.load_openpi_params(tmp_path / "empty", CONFIG)
+    (tmp_path / "other" / "params").mkdir(parents=True)
+    (tmp_path / "other" / "params" / "notes.txt").write_text("hello")
+    with pytest.raises(models.CheckpointError, match=r"holds no orbax checkpoint .*notes\.txt"):
+        models.load_openpi_params(tmp_path / "other", CONFIG)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(models.CheckpointError, match="not a directory"):
+        models.load_openpi_params(tmp_path / "file", CONFIG)
+
+
 def test_init_params_matches_the_abstract_tree(tmp_path):
     # rbg keys: the threefry init compiles slowly on the CPU runners
     params = models.init_params(CONFIG, jax.random.key(0, impl="rbg"))

@@ -104,18 +104,34 @@ def load_openpi_params(
       CheckpointError: the directory is not a readable orbax checkpoint (names the directory), or
         the tree differs from the model's (names the first differing key path and both shapes).
     """
+    given = pathlib.Path(path).expanduser()
+    if not given.exists():
+        raise CheckpointError(f"{given}: the checkpoint path does not exist")
     directory = _params_dir(path)
+    if not directory.is_dir():
+        raise CheckpointError(f"{directory}: not a directory (expected a checkpoint folder)")
+    layout = "expected <dir>/params as written by openpi or save_params"
+    if not any(directory.iterdir()):
+        raise CheckpointError(
+            f"{directory}: the folder is empty, it holds no orbax checkpoint ({layout})"
+        )
     dtype = jnp.dtype(config.dtype if dtype is None else dtype)
     checkpointer = ocp.PyTreeCheckpointer()
     try:
         metadata = checkpointer.metadata(directory)
         tree = getattr(metadata, "item_metadata", metadata)
         tree = getattr(tree, "tree", tree)
-        item = {"params": tree["params"]}
     except Exception as error:  # orbax raises many types; name the directory
         raise CheckpointError(
             f"{directory}: not a readable orbax checkpoint with a 'params' item ({error})"
         ) from error
+    if not isinstance(tree, Mapping) or "params" not in tree:
+        found = sorted(child.name for child in directory.iterdir())[:5]
+        what = (
+            "holds no orbax checkpoint" if not isinstance(tree, Mapping) else "has no 'params' item"
+        )
+        raise CheckpointError(f"{directory}: {what} ({layout}; found {found})")
+    item = {"params": tree["params"]}
     # Check shapes from the metadata first: a mismatch is reported before reading any array.
     check_params(config, _strip_value(item["params"]), name=str(directory))
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
