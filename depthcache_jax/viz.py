@@ -28,6 +28,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
 from depthcache_jax.config import PRIMARY, DepthCacheConfig, ViewSpec  # noqa: E402
 
@@ -36,6 +38,9 @@ REGION_COLORS = ("#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2
 UNKNOWN_COLOR = "#7f7f7f"
 PROTECTED_COLOR = "#ffd700"
 BOUNDARY_COLOR = "white"
+# Per line of `plot_tokens_over_time`, so coinciding lines stay apart.
+LINE_STYLES = ("-", "--", "-.", ":")
+MARKERS = ("o", "s", "^", "D", "v", "P", "X")
 
 
 def _rgba(color: str, alpha: float) -> np.ndarray:
@@ -158,6 +163,27 @@ def draw_token_map(
         ax.set_title(title, fontsize=9)
 
 
+def token_map_legend(region, num_regions: int, region_depth=None) -> list:
+    """Legend handles for a primary view's token map: one tint per depth region present (near →
+    far, with its mean depth when ``region_depth`` is given), unknown depth, protected patches and
+    the lines between merged groups."""
+    region = np.asarray(region).astype(np.int64)
+    handles = []
+    for slot in range(num_regions):
+        if not (region == slot).any():
+            continue
+        label = f"region {slot + 1}"
+        if region_depth is not None:
+            label += f" ({float(np.asarray(region_depth)[slot]):.2f} m)"
+        color = REGION_COLORS[slot % len(REGION_COLORS)]
+        handles.append(Patch(facecolor=_rgba(color, 0.6), edgecolor="none", label=label))
+    if (region == num_regions).any():
+        handles.append(Patch(facecolor=_rgba(UNKNOWN_COLOR, 0.6), label="unknown depth"))
+    handles.append(Patch(facecolor="none", edgecolor=PROTECTED_COLOR, label="protected"))
+    handles.append(Line2D([], [], color="0.6", linewidth=1.2, label="between merged groups"))
+    return handles
+
+
 def plot_token_map(
     cfg: DepthCacheConfig,
     images: Sequence,
@@ -179,6 +205,9 @@ def plot_token_map(
       title: figure title.
       fill_groups: colour every merged group too (auxiliary views always are).
       fig: draw into this figure (cleared) instead of a new one.
+
+    With a state past warmup a legend under the panels names the depth tint (near → far, with
+    each region's mean depth), unknown depth, protected patches and the group lines.
     """
     num_views = len(cfg.views)
     if fig is None:
@@ -188,6 +217,7 @@ def plot_token_map(
     axes = fig.subplots(1, num_views, squeeze=False)[0]
     assignment = np.asarray(reduced.assignment)
     mask = np.asarray(reduced.mask)
+    legend = None
     for index, (view, image, ax) in enumerate(zip(cfg.views, images, axes, strict=True)):
         groups = view_assignment(cfg, assignment, index)
         offset = cfg.view_offsets[index]
@@ -207,9 +237,17 @@ def plot_token_map(
             fill_groups=fill_groups or view.role != PRIMARY,
             title=label,
         )
+        if primary:
+            legend = token_map_legend(
+                state.region, cfg.num_regions, getattr(state, "region_depth", None)
+            )
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    if legend:
+        fig.legend(handles=legend, loc="lower center", ncol=min(len(legend), 4), fontsize=7)
+        fig.tight_layout(rect=(0, 0.06 * (1 + (len(legend) - 1) // 4), 1, 1))
+    else:
+        fig.tight_layout()
     return fig
 
 
@@ -246,8 +284,23 @@ def plot_tokens_over_time(
     else:
         fig = ax.figure
     series = counts if isinstance(counts, Mapping) else {"tokens": counts}
-    for name, values in series.items():
-        ax.plot(np.arange(len(values)), np.asarray(values), label=name, linewidth=1.5)
+    # Lines often coincide (identity and a compressor that stays at full resolution): each later
+    # line is thinner and drawn on top, with its own dash pattern and markers, so one hidden under
+    # another still shows around and between them.
+    for rank, (name, values) in enumerate(series.items()):
+        values = np.asarray(values)
+        ax.plot(
+            np.arange(len(values)),
+            values,
+            label=name,
+            linewidth=max(3.0 - 0.7 * rank, 0.8),
+            linestyle=LINE_STYLES[rank % len(LINE_STYLES)],
+            marker=MARKERS[rank % len(MARKERS)],
+            markersize=max(6.0 - rank, 3.0),
+            markevery=(rank, max(len(values) // 12, len(series))),
+            alpha=0.9,
+            zorder=2 + rank,
+        )
     if total is not None:
         ax.axhline(total, color="black", linestyle="--", linewidth=0.8, label=f"N = {total}")
     styles = ("red", "purple", "teal", "brown")

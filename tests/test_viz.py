@@ -1,5 +1,7 @@
 """Figures: token map, tokens over time, animation (smoke tests on a tiny layout)."""
 
+import functools
+
 import jax
 import numpy as np
 
@@ -7,6 +9,7 @@ from depthcache_jax import DepthCacheConfig, ViewSpec, init, step, viz
 from depthcache_jax.synthetic import make_episode, synthetic_images
 
 
+@functools.cache
 def _run(cfg, steps):
     frames = make_episode(cfg, jax.random.key(0), steps)
     compress = jax.jit(step, static_argnums=0)
@@ -66,3 +69,34 @@ def test_writes_png_and_gif(tmp_path):
     )
     with open(gif, "rb") as handle:
         assert handle.read(3) == b"GIF"
+
+
+def test_token_map_legend_names_the_depth_tint():
+    cfg = _cfg()
+    reduced, state = _run(cfg, 8)[-1]
+    assert int(state.phase) == 1, "the test needs a state past warmup"
+    fig = viz.plot_token_map(cfg, synthetic_images(cfg, 7), reduced, state)
+    labels = [text.get_text() for text in fig.legends[0].get_texts()]
+    regions = np.unique(np.asarray(state.region))
+    expected = [
+        f"region {k + 1} ({float(state.region_depth[k]):.2f} m)"
+        for k in regions
+        if 0 <= k < cfg.num_regions
+    ]
+    assert labels[: len(expected)] == expected and expected
+    assert labels[-2:] == ["protected", "between merged groups"]
+    # No regions to name during warmup or without a state (a baseline).
+    assert not viz.plot_token_map(cfg, synthetic_images(cfg, 7), reduced, None).legends
+
+
+def test_coinciding_lines_stay_visible():
+    counts = [32] * 10 + [20] * 30
+    fig = viz.plot_tokens_over_time({"a": counts, "b": counts, "c": counts}, total=32)
+    lines = fig.axes[0].get_lines()[:3]
+    assert len({(line.get_linestyle(), line.get_marker()) for line in lines}) == 3
+    widths = [line.get_linewidth() for line in lines]
+    assert widths == sorted(widths, reverse=True) and len(set(widths)) == 3
+    # Markers at different calls, so a line drawn under another still shows its own.
+    offsets = [line.get_markevery()[0] for line in lines]
+    step = lines[0].get_markevery()[1]
+    assert len({offset % step for offset in offsets}) == 3
