@@ -8,7 +8,10 @@ runs on the compacted tokens). It shows a progress bar, prints a table (tokens p
 ``--out`` (default ``out/``) an animated GIF of the first DepthCache episode with the token map
 overlaid, the token map of one frame (PNG), tokens over time (PNG) and ``summary.json``. With no
 trained checkpoint (``checkpoints/policy_small_<task>``, see ``experiments/train_policy.py``) the
-policy has random weights and the job says so: success is then meaningless.
+policy has random weights and the job says so: success is then meaningless. A compressor whose
+defaults do not fit the model is fitted and the job says so (FastV's layer 2 in the 2-layer tiny
+model becomes layer 1); a compressor that fails is reported in the table with its error, the others
+still run, every file is still written, and the exit code is 1.
 
 ``--synthetic`` runs the DepthCache compressor alone over the synthetic moving tabletop scene
 (`depthcache_jax.synthetic`) on CPU: a progress bar, a per-step table (tokens, retention ρ,
@@ -38,17 +41,34 @@ import numpy as np
 from depthcache_jax import xla_flags
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each flag's default, except where there is none to show (a switch off, or ``None``,
+    whose help says what happens then)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line flags of the main job."""
+    """The command-line flags of the main job, in three groups: both modes, the closed loop (the
+    default mode) and ``--synthetic`` only; ``--help`` shows each default."""
     parser = argparse.ArgumentParser(
         prog="python -m depthcache_jax",
         description="DepthCache in JAX: run the compressor and write the token map, plot and video.",
+        formatter_class=_HelpFormatter,
     )
-    parser.add_argument(
+    common = parser.add_argument_group("both modes")
+    common.add_argument(
         "--synthetic",
         action="store_true",
         help="compressor alone over the synthetic moving tabletop scene (no model, no simulator)",
     )
+    common.add_argument("--seed", type=int, default=0, help="seed of scenes and weights")
+    common.add_argument("--out", default="out", help="output directory (created)")
+    common.add_argument("--no-video", action="store_true", help="skip the animated GIF")
+    common.add_argument("--no-progress", action="store_true", help="no progress bar")
     loop = parser.add_argument_group("closed loop (default mode)")
     loop.add_argument("--task", default="pick_place", help="sim task (pick_place, stack, ...)")
     loop.add_argument("--episodes", type=int, default=2, help="episodes per compressor")
@@ -60,7 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument(
         "--model", default="policy_small", choices=("policy_small", "tiny"), help="policy config"
     )
-    loop.add_argument("--checkpoint", default=None, help="params dir (default: checkpoints/...)")
+    loop.add_argument(
+        "--checkpoint",
+        default=None,
+        help="params dir; by default checkpoints/<model>_<task> when it exists, else random weights",
+    )
     loop.add_argument(
         "--set",
         action="append",
@@ -73,22 +97,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--execute",
         type=int,
         default=None,
-        help="actions executed per model call (default: the checkpoint's policy.json, else 5)",
+        help="actions executed per model call; by default the checkpoint's policy.json, else 5",
     )
-    loop.add_argument("--max-steps", type=int, default=None, help="control steps per episode")
     loop.add_argument(
-        "--sim-resolution", type=int, default=None, help="render size (default: the model's)"
+        "--max-steps",
+        type=int,
+        default=None,
+        help="control steps per episode; by default the task's",
     )
-    synthetic = parser.add_argument_group("--synthetic mode")
-    parser.add_argument("--steps", type=int, default=60, help="(--synthetic) steps per episode")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="out", help="output directory (created)")
+    loop.add_argument(
+        "--sim-resolution", type=int, default=None, help="render size; by default the model's"
+    )
+    synthetic = parser.add_argument_group("--synthetic mode only")
+    synthetic.add_argument("--steps", type=int, default=60, help="steps per episode")
+    synthetic.add_argument("--every", type=int, default=5, help="print every k-th step")
     synthetic.add_argument("--grid", type=int, default=16, help="patch grid per view (grid x grid)")
     synthetic.add_argument("--resolution", type=int, default=224, help="depth/image resolution")
     synthetic.add_argument("--token-dim", type=int, default=2048, help="token width D")
-    parser.add_argument("--every", type=int, default=5, help="(--synthetic) print every k-th step")
-    parser.add_argument("--no-video", action="store_true", help="skip the animated GIF")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
@@ -219,6 +244,7 @@ def run_synthetic(args: argparse.Namespace) -> dict:
         "compile_s": compile_s,
         "restores": int(state.restore_count),
         "reinits": int(state.reinit_count),
+        "nonfinite_tokens": int(state.nonfinite_count),
         "tokens_per_step": counts.tolist(),
     }
     print(
@@ -360,12 +386,104 @@ def _policy(args):
     return model, params, note
 
 
-def run_closed_loop(args: argparse.Namespace) -> dict:
-    """The closed loop per compressor through the deployment loop; table, figures, summary."""
+def fit_compressor(compressor, model, overrides: dict):
+    """``(compressor fitted to the model, note or None)``: the compressor's defaults made to fit
+    ``model``. FastV's default layer K = 2 does not exist in the 2-layer tiny model, so K is
+    clipped to ``depth − 1`` (unless ``--set prune_layer=...`` asked for a layer) and the note says
+    so."""
+    from depthcache_jax import compressors
+    from depthcache_jax.compressors.fastv import fit_prune_layer
+
+    if compressor.kind != compressors.MODEL or "prune_layer" in overrides:
+        return compressor, None
+    config, note = fit_prune_layer(compressor.config, model.depth)
+    if note is None:
+        return compressor, None
+    return compressor.replace(prune_layer=config.prune_layer), f"{compressor.name}: {note}"
+
+
+def _primary_tokens(cfg, reduced) -> int:
+    """Valid tokens of the compressor's primary (first) view in one `Reduced`."""
+    count = cfg.compressor.views[0].num_patches
+    return int(np.asarray(reduced.mask)[:count].sum())
+
+
+def pick_token_map_call(cfg, frames: Sequence[dict]) -> tuple[int, bool]:
+    """``(index, merged)``: the call drawn in ``token_map.png``. The middle one of the calls whose
+    primary view is merged (fewer tokens than patches), so the map shows merged groups; with no
+    such call, the one with the fewest tokens and ``merged = False``."""
+    full = cfg.compressor.views[0].num_patches
+    merged = [i for i, f in enumerate(frames) if _primary_tokens(cfg, f["reduced"]) < full]
+    if merged:
+        return merged[len(merged) // 2], True
+    return int(np.argmin([f["tokens"] for f in frames])), False
+
+
+def _run_one(name, args, model, params, text, base, overrides, capture_video):
+    """One compressor through the deployment loop: ``(summary, counts, video frames, notes)``."""
     import jax
     from tqdm.auto import tqdm
 
-    from depthcache_jax import compressors, deploy, rollout, viz
+    from depthcache_jax import compressors, deploy, rollout
+
+    compressor = compressors.get(name)
+    fields = {f.name for f in dataclasses.fields(compressor.config)}
+    applied = {k: v for k, v in overrides.items() if k in fields}
+    compressor, note = fit_compressor(compressor.replace(**applied), model, applied)
+    cfg = rollout.make_loop_config(
+        base.task, model, compressor, execute=args.execute, num_calls=base.calls_per_episode
+    )
+    frames = []
+    capture = capture_video and cfg.compressor.kind != compressors.MODEL and name != "identity"
+    calls = args.episodes * cfg.calls_per_episode
+    bar = tqdm(total=calls, desc=name, disable=args.no_progress, file=sys.stderr)
+
+    def on_call(index, record, extras):
+        bar.update(1)
+        bar.set_postfix(tokens=int(record.num_tokens), episode=int(record.episode))
+        if capture and int(record.episode) == 0:
+            frames.append(jax.device_get(extras) | {"tokens": int(record.num_tokens)})
+
+    try:
+        records, stats = deploy.run_deployment(
+            cfg,
+            params,
+            text,
+            jax.random.key(args.seed),
+            num_calls=calls,
+            on_call=on_call,
+            until_episodes=args.episodes,
+        )
+    finally:
+        bar.close()
+    summary = stats.summary()
+    success = [bool(r.success) for r in records if bool(r.done)]
+    counts = [int(r.num_tokens) for r in records]
+    summary.update(
+        compressor=name,
+        episodes=len(success),
+        successes=int(sum(success)),
+        success_rate=float(sum(success) / max(len(success), 1)),
+        tokens_model_mean=float(np.mean(counts)),
+        retention_rho=float(np.mean(counts) / base.num_tokens),
+        tokens_per_call=counts,
+    )
+    if note:
+        summary["note"] = note
+    return summary, counts, ((name, cfg, frames) if capture and frames else None), note
+
+
+def run_closed_loop(args: argparse.Namespace) -> dict:
+    """The closed loop per compressor through the deployment loop; table, figures, summary.
+
+    A compressor that fails is reported in the table (and ``summary.json``, under ``failed``) with
+    its error; the others still run and every file is still written.
+    """
+    import traceback
+
+    import jax
+
+    from depthcache_jax import rollout, viz
 
     model, params, note, names, base = resolve_loop(args)
     total = base.num_tokens
@@ -380,51 +498,23 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
     overrides = parse_overrides(args.set)
     if overrides:
         print(f"compressor overrides: {overrides}")
-    results, rows, counts_by_name = {}, [], {}
+    results, rows, counts_by_name, failed = {}, [], {}, {}
     video = None
     for name in names:
-        compressor = compressors.get(name)
-        fields = {f.name for f in dataclasses.fields(compressor.config)}
-        compressor = compressor.replace(**{k: v for k, v in overrides.items() if k in fields})
-        cfg = rollout.make_loop_config(
-            base.task, model, compressor, execute=args.execute, num_calls=base.calls_per_episode
-        )
-        frames = []
-        capture = video is None and cfg.compressor.kind != compressors.MODEL and name != "identity"
-        calls = args.episodes * cfg.calls_per_episode
-        bar = tqdm(total=calls, desc=name, disable=args.no_progress, file=sys.stderr)
-
-        def on_call(index, record, extras, bar=bar, capture=capture, frames=frames):
-            bar.update(1)
-            bar.set_postfix(tokens=int(record.num_tokens), episode=int(record.episode))
-            if capture and int(record.episode) == 0:
-                frames.append(jax.device_get(extras) | {"tokens": int(record.num_tokens)})
-
-        records, stats = deploy.run_deployment(
-            cfg,
-            params,
-            text,
-            jax.random.key(args.seed),
-            num_calls=calls,
-            on_call=on_call,
-            until_episodes=args.episodes,
-        )
-        bar.close()
-        if capture and frames:
-            video = (name, cfg, frames)
-        summary = stats.summary()
-        success = [bool(r.success) for r in records if bool(r.done)]
-        counts = [int(r.num_tokens) for r in records]
+        try:
+            summary, counts, captured, fitted = _run_one(
+                name, args, model, params, text, base, overrides, video is None
+            )
+        except Exception as error:  # one compressor's failure must not lose the others' results
+            failed[name] = f"{type(error).__name__}: {error}"
+            print(f"{name} FAILED: {failed[name]}", file=sys.stderr)
+            traceback.print_exc(file=sys.stderr)
+            rows.append({"name": name, "tokens": "FAILED", "rho": "-", "success": "-"})
+            continue
+        if fitted:
+            print(fitted)
+        video = video or captured
         counts_by_name[name] = counts
-        summary.update(
-            compressor=name,
-            episodes=len(success),
-            successes=int(sum(success)),
-            success_rate=float(sum(success) / max(len(success), 1)),
-            tokens_model_mean=float(np.mean(counts)),
-            retention_rho=float(np.mean(counts) / total),
-            tokens_per_call=counts,
-        )
         results[name] = summary
         rows.append(
             {
@@ -440,6 +530,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
                 "compiles": summary["model_compiles"],
                 "xla": f"{summary['backend_compiles']} ({summary['compile_s']:.0f} s)",
                 "waste": f"{summary['padding_waste']:.3f}",
+                "nonfinite": summary["nonfinite_tokens"],
             }
         )
     print(
@@ -458,6 +549,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
                 ("compiles", "model compiles"),
                 ("xla", "XLA compiles"),
                 ("waste", "padding waste"),
+                ("nonfinite", "non-finite tokens"),
             ],
         )
     )
@@ -465,8 +557,11 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
         "ms are medians over calls after the first (render + encode + compressor + model + "
         "physics); 'model ms' = compact + sample_actions on the chosen bucket; 'model compiles' "
         "= one per bucket; 'XLA compiles' counts every backend compile of the run (pieces shared "
-        "with an earlier compressor are not compiled again)."
+        "with an earlier compressor are not compiled again); 'non-finite tokens' = image tokens "
+        "with a NaN or inf the compressor replaced and kept out of merging."
     )
+    for name, message in failed.items():
+        print(f"FAILED {name}: {message}")
     if "identity" in results:
         reference = results["identity"]["model_ms_median"]
         for name, summary in results.items():
@@ -491,20 +586,24 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
             xlabel="model call",
         )
     }
+    token_map_call = None
     if video is not None:
         name, cfg, frames = video
         views = cfg.compressor.config
         state_of = lambda f: (
             f["compressor_state"] if hasattr(f["compressor_state"], "region") else None
         )
-        middle = frames[len(frames) // 2]
+        token_map_call, merged = pick_token_map_call(cfg, frames)
+        shown = frames[token_map_call]
+        primary = cfg.compressor.views[0]
         paths["token_map"] = viz.save_token_map(
             os.path.join(args.out, "token_map.png"),
             views,
-            middle["rgb"],
-            middle["reduced"],
-            state_of(middle),
-            title=f"{name}: {middle['tokens']}/{total} tokens",
+            shown["rgb"],
+            shown["reduced"],
+            state_of(shown),
+            title=f"{name}, episode 0, call {token_map_call}: {shown['tokens']}/{total} tokens"
+            + ("" if merged else f" ({primary.name} never merged in this episode)"),
         )
         if not args.no_video:
             paths["video"] = viz.save_token_map_animation(
@@ -529,6 +628,8 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
         "seed": args.seed,
         "compressor_overrides": overrides,
         "compressors": results,
+        "failed": failed,
+        "token_map_call": token_map_call,
         "files": paths,
     }
     with open(os.path.join(args.out, "summary.json"), "w") as handle:
@@ -546,9 +647,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise SystemExit("--steps and --episodes must be >= 1")
     if args.synthetic:
         run_synthetic(args)
-    else:
-        run_closed_loop(args)
-    return 0
+        return 0
+    summary = run_closed_loop(args)
+    return 1 if summary["failed"] else 0
 
 
 if __name__ == "__main__":

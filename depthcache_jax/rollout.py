@@ -93,6 +93,15 @@ class LoopConfig:
                     f"LoopConfig: compressor view {view.name!r} has grid {view.grid} and width "
                     f"{view.token_dim}; the model gives ({grid}, {grid}) x {self.model.width}"
                 )
+        if self.compressor.kind == MODEL:
+            layer = getattr(self.compressor.config, "prune_layer", None)
+            if layer is not None and not 1 <= layer < self.model.depth:
+                raise ValueError(
+                    f"LoopConfig: compressor {self.compressor.name!r} prunes after layer {layer}; "
+                    f"the {self.model.depth}-layer model {self.model.name!r} needs "
+                    f"1 <= prune_layer < {self.model.depth} (compressors.fastv.fit_prune_layer "
+                    "clips it)"
+                )
         if tuple(v.name for v in views) != tuple(self.model.cameras):
             raise ValueError(
                 f"LoopConfig: compressor views {[v.name for v in views]} != model cameras "

@@ -42,20 +42,82 @@ def test_synthetic_job_writes_table_and_files(tmp_path, capsys):
     assert 0 < summary["retention_rho"] <= 1
 
 
+def _boom(config, state, frame):
+    raise RuntimeError("boom: a compressor that fails")
+
+
 @pytest.mark.slow
-def test_closed_loop_job_writes_table_video_and_plot(tmp_path, capsys):
+def test_closed_loop_job_writes_table_video_and_plot(tmp_path, capsys, monkeypatch):
+    """The README's flags together: ``--model tiny`` with FastV (whose default layer 2 does not
+    exist in the 2-layer model: clipped, and said) and a compressor that fails (reported in the
+    table; the others' results and files are still written; exit code 1)."""
+    from depthcache_jax import compressors
+    from depthcache_jax.compressors import identity, registry
+
+    broken = lambda: compressors.Compressor(
+        "broken", identity.IdentityConfig(), compressors.MERGE, identity.init, _boom
+    )
+    monkeypatch.setitem(registry._REGISTRY, "broken", broken)
     out = tmp_path / "loop"
     args = ["--model", "tiny", "--sim-resolution", "32", "--episodes", "1", "--max-steps", "10"]
-    args += ["--compressors", "identity,depthcache"]
+    args += ["--compressors", "identity,depthcache,broken,fastv"]
     code = main([*args, "--out", str(out), "--no-progress"])
-    assert code == 0
-    printed = capsys.readouterr().out
+    assert code == 1  # a compressor failed
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "RANDOM WEIGHTS" in printed  # no checkpoint for the tiny model: said plainly
+    assert "Failed to import warp" not in printed + captured.err
     for column in ("tokens/call", "rho", "ms/call", "compressor ms", "success", "padding waste"):
         assert column in printed, column
+    assert "non-finite tokens" in printed
+    table_row = next(line for line in printed.splitlines() if line.strip().startswith("broken"))
+    assert "FAILED" in table_row
+    assert "FAILED broken: RuntimeError: boom" in printed
+    assert "fastv: FastV prune_layer 2 does not exist in a 2-layer" in printed
     for name in ("episode.gif", "token_map.png", "tokens_over_time.png", "summary.json"):
         assert os.path.getsize(out / name) > 0, name
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["compressors"]) == {"identity", "depthcache"}
+    assert set(summary["compressors"]) == {"identity", "depthcache", "fastv"}
+    assert list(summary["failed"]) == ["broken"] and "boom" in summary["failed"]["broken"]
     assert summary["compressors"]["identity"]["retention_rho"] == 1.0
     assert summary["compressors"]["depthcache"]["episodes"] == 1
+    assert summary["compressors"]["fastv"]["episodes"] == 1
+    assert "pruning after layer 1" in summary["compressors"]["fastv"]["note"]
+    # FastV at rho 0.6 over 32 image tokens keeps 20 in the model.
+    assert set(summary["compressors"]["fastv"]["tokens_per_call"]) == {20}
+    for name in ("identity", "depthcache", "fastv"):
+        assert summary["compressors"][name]["nonfinite_tokens"] == 0
+    assert isinstance(summary["token_map_call"], int)
+
+
+def test_help_shows_defaults_and_groups_the_synthetic_flags(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert "(default: pick_place)" in text and "(default: identity,depthcache,tome_uniform)" in text
+    assert "(default: 0)" in text  # --seed: a zero default is still shown
+    synthetic = text[text.index("--synthetic mode only:") :]
+    for flag in ("--steps", "--every", "--grid", "--resolution", "--token-dim"):
+        assert flag in synthetic, flag
+    loop = text[text.index("closed loop (default mode):") : text.index("--synthetic mode only:")]
+    assert "--steps" not in loop and "--episodes" in loop
+
+
+def test_token_map_call_is_one_where_the_primary_view_is_merged():
+    import numpy as np
+
+    from depthcache_jax import Reduced
+    from depthcache_jax.cli import pick_token_map_call
+
+    class _Views:
+        class compressor:  # noqa: N801 - a stand-in with the one attribute read
+            views = (type("View", (), {"num_patches": 4})(),)
+
+    def frame(primary_kept):
+        mask = np.array([True] * primary_kept + [False] * (4 - primary_kept) + [True] * 4)
+        reduced = Reduced(mask, mask, mask, mask, mask.sum(), mask, 0)
+        return {"reduced": reduced, "tokens": int(mask.sum())}
+
+    frames = [frame(4), frame(4), frame(3), frame(2), frame(4), frame(2)]
+    assert pick_token_map_call(_Views, frames) == (3, True)
+    assert pick_token_map_call(_Views, [frame(4), frame(4)]) == (0, False)

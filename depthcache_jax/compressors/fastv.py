@@ -87,6 +87,31 @@ class FastVConfig:
         return FastVPrune(layer=self.prune_layer, keep=self.keep_for(count))
 
 
+def fit_prune_layer(config: FastVConfig, depth: int) -> tuple[FastVConfig, str | None]:
+    """``config`` with K clipped to a ``depth``-layer language model, and a note when it changed.
+
+    FastV needs ``1 <= K < depth`` (at least one layer after the cut). FastV's K = 2 does not exist
+    in a 2-layer model (the tiny CPU config): there the last layer that still leaves a pruned layer,
+    ``depth − 1``, is used.
+
+    >>> fit_prune_layer(FastVConfig(), 2)[0].prune_layer
+    1
+
+    Raises:
+      ValueError: if ``depth < 2`` (no layer is left to prune in).
+    """
+    if depth < 2:
+        raise ValueError(f"FastV needs a language model of >= 2 layers to prune in, got {depth}")
+    if config.prune_layer < depth:
+        return config, None
+    layer = depth - 1
+    note = (
+        f"FastV prune_layer {config.prune_layer} does not exist in a {depth}-layer language "
+        f"model: pruning after layer {layer} instead"
+    )
+    return dataclasses.replace(config, prune_layer=layer), note
+
+
 def keep_mask(scores: Float[Array, " N"], keep: int) -> Bool[Array, " N"]:
     """FastV's selection: the ``keep`` image tokens with the highest received attention.
 
