@@ -5,7 +5,8 @@ Public API (pure functions over pytrees; the config is a static, hashable argume
     cfg = DepthCacheConfig()                      # pi0.5: third-person + wrist, 16x16x2048 each
     state = init(cfg)
     reduced, state = jax.jit(step, static_argnums=0)(cfg, state, frame)
-    tokens, mask, positions = compact(reduced, capacity=384)
+    capacity = select_bucket(int(reduced.num_tokens), make_buckets(cfg.num_tokens))
+    tokens, mask, positions = compact(reduced, capacity)   # the valid tokens, raster order
 """
 
 from depthcache_jax.cache import init, step

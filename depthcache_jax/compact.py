@@ -39,7 +39,8 @@ def compact(
     `overflow_count` to see how many tokens were folded.
 
     Example:
-      >>> tokens, mask, positions = compact(reduced, 384)  # doctest: +SKIP
+      >>> capacity = select_bucket(int(reduced.num_tokens), make_buckets(512))  # doctest: +SKIP
+      >>> tokens, mask, positions = compact(reduced, capacity)  # doctest: +SKIP
     """
     if not isinstance(capacity, int | np.integer) or capacity < 1:
         raise ValueError(f"compact: capacity must be a static int >= 1, got {capacity!r}")

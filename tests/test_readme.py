@@ -1,0 +1,119 @@
+"""The README's Python blocks run, so the documented examples cannot drift from the code.
+
+Every ```python block of README.md is executed in a fresh namespace with the README's own text; a
+block in a new section runs as written too. One substitution, so CI stays fast on a 2-core CPU, is
+documented here:
+
+* "The closed loop as a function" compiles and runs the whole closed loop (render → encode →
+  compress → act → MJX under ``lax.scan``), which takes minutes with ``policy_small``; the test runs
+  it with the ``tiny`` policy (two cameras, 32² images, 2 model layers) in place of
+  ``policy_small`` and 10-step episodes, i.e. ``models.get_config`` and
+  ``rollout.make_loop_config`` are patched, not the README's text. `tests/test_rollout.py` checks
+  the same functions' results.
+
+The Quickstart runs as written (pi0.5's layout, 512 tokens of 2048) and the model block runs on the
+``tiny`` config, as it says.
+"""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+import re
+
+import numpy as np
+import pytest
+
+README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+
+
+def python_blocks() -> list[tuple[str, int, str]]:
+    """``(section heading, line number, code)`` of every ```python block, in README order."""
+    text = README.read_text()
+    blocks, section = [], ""
+    for match in re.finditer(r"^## ([^\n]+)$|^```python\n(.*?)^```", text, re.M | re.S):
+        if match.group(1) is not None:
+            section = match.group(1).strip()
+        else:
+            line = text[: match.start()].count("\n") + 2
+            blocks.append((section, line, match.group(2)))
+    return blocks
+
+
+BLOCKS = python_blocks()
+SECTIONS = sorted({section for section, _, _ in BLOCKS})
+
+
+def run_block(section: str, line: int, code: str) -> dict:
+    namespace: dict = {"__name__": f"readme_{line}"}
+    exec(compile(code, f"{README}:{line}", "exec"), namespace)
+    return namespace
+
+
+def test_readme_has_the_documented_blocks():
+    assert {"Quickstart", "The closed loop as a function"} <= set(SECTIONS), SECTIONS
+    assert any(section.startswith("The model") for section in SECTIONS), SECTIONS
+
+
+def test_quickstart_runs_as_written():
+    (block,) = [b for b in BLOCKS if b[0] == "Quickstart"]
+    namespace = run_block(*block)
+    reduced, capacity = namespace["reduced"], namespace["capacity"]
+    # The bucket holds every valid token: nothing was folded into the last slot.
+    count = int(reduced.num_tokens)
+    assert capacity in namespace["buckets"] and capacity >= count
+    assert int(np.asarray(namespace["mask"]).sum()) == count
+    np.testing.assert_array_equal(
+        np.asarray(namespace["positions"])[:count], np.flatnonzero(np.asarray(reduced.mask))
+    )
+    counts = np.asarray(namespace["counts"])
+    assert counts.shape == (60,) and counts.min() < 512  # the episode compresses
+
+
+def test_model_block_runs_on_the_tiny_config():
+    (block,) = [b for b in BLOCKS if b[0].startswith("The model")]
+    namespace = run_block(*block)
+    config = namespace["config"]
+    assert config.name == "tiny"
+    tokens_per_camera = config.tokens_per_camera
+    assert namespace["image_tokens"].shape == (1, 2 * tokens_per_camera, config.width)
+    actions = np.asarray(namespace["actions"])
+    assert actions.shape == (1, config.action_horizon, config.action_dim)
+    assert np.isfinite(actions).all()
+    assert namespace["attention"].shape == (1, 2 * tokens_per_camera)
+
+
+@pytest.mark.slow
+def test_closed_loop_block_runs_with_the_tiny_policy(monkeypatch):
+    """The substitution of the module docstring: tiny policy, 10-step episodes."""
+    from depthcache_jax import models, rollout
+    from depthcache_jax.models.config import tiny_config
+
+    tiny = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
+    get_config = models.get_config
+    monkeypatch.setattr(
+        models, "get_config", lambda name: tiny if name == "policy_small" else get_config(name)
+    )
+    monkeypatch.setattr(
+        rollout,
+        "make_loop_config",
+        functools.partial(rollout.make_loop_config, max_steps=10),
+    )
+    (block,) = [b for b in BLOCKS if b[0] == "The closed loop as a function"]
+    namespace = run_block(*block)
+    records = namespace["records"]
+    calls = namespace["cfg"].num_calls
+    assert namespace["cfg"].model is tiny and calls == 2  # 10 steps, 5 actions per call
+    assert np.asarray(records.num_tokens).shape == (calls,)
+    assert np.isfinite(np.asarray(records.actions)).all()
+
+
+COVERED = ("Quickstart", "The model", "The closed loop as a function")
+OTHERS = [block for block in BLOCKS if not block[0].startswith(COVERED)]
+
+
+@pytest.mark.parametrize("block", OTHERS, ids=[f"line{line}" for _, line, _ in OTHERS])
+def test_every_other_block_runs_as_written(block):
+    """A new README block runs as written too; one that cannot run in CI needs a documented
+    substitution above."""
+    run_block(*block)
