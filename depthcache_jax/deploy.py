@@ -76,15 +76,18 @@ def sampling_key(loop: LoopState) -> jax.Array:
 def _canonical(cfg: LoopConfig, keep_compressor: bool = False) -> LoopConfig:
     """``cfg`` with the parts a piece does not read normalised, so runs with different
     compressors share that piece's compile (rendering and physics do not depend on the
-    compressor; the model only on whether it prunes)."""
+    compressor; the model only on whether it prunes). Only the book-keeping (``keep_compressor``)
+    reads the episode length; the other pieces share their compiles across episode lengths."""
     compressor = cfg.compressor
     if not keep_compressor:
         compressor = compressors.get("identity", views=cfg.compressor.views)
-    return dataclasses.replace(cfg, compressor=compressor, num_calls=1)
+    episode_calls = cfg.episode_calls if keep_compressor else None
+    return dataclasses.replace(cfg, compressor=compressor, num_calls=1, episode_calls=episode_calls)
 
 
 def _model_config(cfg: LoopConfig) -> LoopConfig:
-    return _canonical(cfg, keep_compressor=cfg.compressor.kind == MODEL)
+    model_cfg = _canonical(cfg, keep_compressor=cfg.compressor.kind == MODEL)
+    return dataclasses.replace(model_cfg, episode_calls=None)  # the model never reads it
 
 
 @functools.partial(jax.jit, static_argnums=0)

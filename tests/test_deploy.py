@@ -111,6 +111,7 @@ def test_deployment_loop_compiles_once_per_bucket_and_reports():
     records, stats = deploy.run_deployment(cfg, params, text, jax.random.key(0), num_calls=5)
     summary = stats.summary()
     assert summary["calls"] == 5
+    assert stats.nonfinite == [0] * 5 and summary["nonfinite_tokens"] == 0
     for count, bucket, record in zip(stats.counts, stats.buckets, records):
         assert bucket >= count and int(record.num_tokens) == count
         assert int(np.asarray(record.kept).sum()) == count
