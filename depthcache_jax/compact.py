@@ -76,6 +76,9 @@ def select_bucket(num_tokens: int, buckets: Sequence[int]) -> int:
     Raises:
       ValueError: if no bucket is large enough — the caller must include the full capacity.
     """
+    buckets = tuple(buckets)
+    if not buckets or not all(isinstance(b, int | np.integer) and b >= 1 for b in buckets):
+        raise ValueError(f"select_bucket: buckets must be ints >= 1, got {buckets!r}")
     fitting = [b for b in sorted(buckets) if b >= num_tokens]
     if not fitting:
         raise ValueError(
@@ -89,6 +92,10 @@ def make_buckets(
     total: int, sizes: Sequence[float] = (0.5, 0.625, 0.75, 0.875, 1.0)
 ) -> tuple[int, ...]:
     """Static capacities as fractions of ``total`` (rounded up to a multiple of 8), always incl. total."""
+    if not isinstance(total, int | np.integer) or total < 1:
+        raise ValueError(f"make_buckets: total must be an int >= 1, got {total!r}")
+    if not sizes or not all(0.0 < float(f) <= 1.0 for f in sizes):
+        raise ValueError(f"make_buckets: sizes must be fractions in (0, 1], got {tuple(sizes)}")
     buckets = {min(total, int(-(-int(np.ceil(f * total)) // 8) * 8)) for f in sizes}
     buckets.add(total)
     return tuple(sorted(buckets))

@@ -42,7 +42,14 @@ from flax import struct
 
 from depthcache_jax import compressors, models, sim
 from depthcache_jax.compressors import MODEL, Compressor
-from depthcache_jax.config import AUXILIARY, PRIMARY, ViewSpec
+from depthcache_jax.config import (
+    AUXILIARY,
+    PRIMARY,
+    ViewSpec,
+    check_bool,
+    check_choice,
+    check_int,
+)
 from depthcache_jax.types import Frame
 
 #: LIBERO action layout: the sim executes the first 7 dims of the model's (padded) action vector.
@@ -78,13 +85,22 @@ class LoopConfig:
     proportional_attention: bool = False
 
     def __post_init__(self):
+        owner = "LoopConfig"
         horizon = self.model.action_horizon
-        if not 1 <= self.execute <= horizon:
-            raise ValueError(f"LoopConfig.execute: need 1 <= execute <= H={horizon}")
-        if self.num_calls < 1:
-            raise ValueError(f"LoopConfig.num_calls must be >= 1, got {self.num_calls}")
-        if self.positions not in ("patch", "cumsum"):
-            raise ValueError(f"LoopConfig.positions: 'patch' or 'cumsum', got {self.positions!r}")
+        if not isinstance(self.compressor, Compressor):
+            raise ValueError(
+                f"{owner}.compressor: expected a compressors.Compressor, got "
+                f"{type(self.compressor).__name__} (make_loop_config takes a registry name)"
+            )
+        check_int(owner, "execute", self.execute, 1)
+        if self.execute > horizon:
+            raise ValueError(
+                f"{owner}.execute: need 1 <= execute <= H={horizon}, got {self.execute}"
+            )
+        check_int(owner, "num_calls", self.num_calls, 1)
+        check_int(owner, "episode_calls", self.episode_calls, 1, optional=True)
+        check_choice(owner, "positions", self.positions, ("patch", "cumsum"))
+        check_bool(owner, "proportional_attention", self.proportional_attention)
         views = self.compressor.views
         grid = self.model.vision.image_size // self.model.vision.patch_size
         for view in views:

@@ -69,3 +69,16 @@ def test_bad_capacity_and_buckets():
     assert select_bucket(512, buckets) == 512
     with pytest.raises(ValueError, match="largest bucket"):
         select_bucket(513, buckets)
+
+
+def test_bad_bucket_arguments_say_what_is_wrong():
+    with pytest.raises(ValueError, match="select_bucket: buckets must be ints >= 1"):
+        select_bucket(10, [])
+    with pytest.raises(ValueError, match="select_bucket: buckets"):
+        select_bucket(10, [16.0, 32])
+    with pytest.raises(ValueError, match="exceed the largest bucket 32"):
+        select_bucket(40, [16, 32])
+    with pytest.raises(ValueError, match="make_buckets: total"):
+        make_buckets(0)
+    with pytest.raises(ValueError, match="make_buckets: sizes"):
+        make_buckets(512, (0.5, 1.5))

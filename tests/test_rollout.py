@@ -161,3 +161,27 @@ def test_identity_is_the_uncompressed_reference_in_the_same_path():
     _, records = jax.device_get(_jitted_rollout(cfg, params, text, jax.random.key(1)))
     np.testing.assert_array_equal(records.num_tokens, [cfg.num_tokens] * 2)
     assert np.asarray(records.kept).all()
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"execute": 2.5}, "execute"),
+        ({"execute": 0}, "execute"),
+        ({"execute": 11}, "execute"),
+        ({"num_calls": 0}, "num_calls"),
+        ({"episode_calls": 0}, "episode_calls"),
+        ({"positions": "raster"}, "positions"),
+        ({"proportional_attention": 1}, "proportional_attention"),
+    ],
+)
+def test_loop_config_fields_are_checked_naming_the_field(changes, field):
+    cfg = _config()
+    with pytest.raises(ValueError, match=rf"LoopConfig\.{field}: "):
+        dataclasses.replace(cfg, **changes)
+
+
+def test_fastv_layer_must_exist_in_the_model():
+    with pytest.raises(ValueError, match=r"prunes after layer 2; the 2-layer model"):
+        _config("fastv")
+    assert _config("fastv", prune_layer=1).compressor.config.prune_layer == 1
