@@ -411,16 +411,20 @@ def _primary_tokens(cfg, reduced) -> int:
 def pick_token_map_call(cfg, frames: Sequence[dict]) -> tuple[int, bool]:
     """``(index, merged)``: the call drawn in ``token_map.png``. The middle one of the calls whose
     primary view is merged (fewer tokens than patches), so the map shows merged groups; with no
-    such call, the one with the fewest tokens and ``merged = False``."""
+    such call (``merged = False``), the middle one past warmup, so the depth regions and protected
+    patches still show, else the middle call."""
     full = cfg.compressor.views[0].num_patches
     merged = [i for i, f in enumerate(frames) if _primary_tokens(cfg, f["reduced"]) < full]
     if merged:
         return merged[len(merged) // 2], True
-    return int(np.argmin([f["tokens"] for f in frames])), False
+    phase = lambda f: int(np.asarray(getattr(f.get("compressor_state"), "phase", 0)))
+    past_warmup = [i for i, f in enumerate(frames) if phase(f) != 0]
+    candidates = past_warmup or list(range(len(frames)))
+    return candidates[len(candidates) // 2], False
 
 
 def _run_one(name, args, model, params, text, base, overrides, capture_video):
-    """One compressor through the deployment loop: ``(summary, counts, video frames, notes)``."""
+    """One compressor through the deployment loop: ``(summary, counts, video frames or None)``."""
     import jax
     from tqdm.auto import tqdm
 
@@ -430,6 +434,8 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
     fields = {f.name for f in dataclasses.fields(compressor.config)}
     applied = {k: v for k, v in overrides.items() if k in fields}
     compressor, note = fit_compressor(compressor.replace(**applied), model, applied)
+    if note:
+        print(note)
     cfg = rollout.make_loop_config(
         base.task, model, compressor, execute=args.execute, num_calls=base.calls_per_episode
     )
@@ -470,7 +476,7 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
     )
     if note:
         summary["note"] = note
-    return summary, counts, ((name, cfg, frames) if capture and frames else None), note
+    return summary, counts, ((name, cfg, frames) if capture and frames else None)
 
 
 def run_closed_loop(args: argparse.Namespace) -> dict:
@@ -502,7 +508,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
     video = None
     for name in names:
         try:
-            summary, counts, captured, fitted = _run_one(
+            summary, counts, captured = _run_one(
                 name, args, model, params, text, base, overrides, video is None
             )
         except Exception as error:  # one compressor's failure must not lose the others' results
@@ -511,8 +517,6 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
             traceback.print_exc(file=sys.stderr)
             rows.append({"name": name, "tokens": "FAILED", "rho": "-", "success": "-"})
             continue
-        if fitted:
-            print(fitted)
         video = video or captured
         counts_by_name[name] = counts
         results[name] = summary

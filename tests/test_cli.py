@@ -120,4 +120,9 @@ def test_token_map_call_is_one_where_the_primary_view_is_merged():
 
     frames = [frame(4), frame(4), frame(3), frame(2), frame(4), frame(2)]
     assert pick_token_map_call(_Views, frames) == (3, True)
-    assert pick_token_map_call(_Views, [frame(4), frame(4)]) == (0, False)
+    # Never merged: the middle call past warmup (regions and protection exist), else the middle.
+    never = [frame(4) for _ in range(5)]
+    for index, f in enumerate(never):
+        f["compressor_state"] = type("State", (), {"phase": np.int32(index >= 2)})()
+    assert pick_token_map_call(_Views, never) == (3, False)
+    assert pick_token_map_call(_Views, [frame(4), frame(4), frame(4)]) == (1, False)
