@@ -1,24 +1,32 @@
-"""Train the small pi0.5-style policy by behaviour cloning on the scripted experts.
+"""Train the small pi0.5-style policy on every task at once: expert data, then DAgger rounds.
 
-Data: expert episodes collected closed loop in MJX under ``vmap`` + ``lax.scan`` (render both
-cameras, ask the expert for a chunk, execute its first ``--execute`` actions, repeat) — exactly the
-receding-horizon loop the policy will run in. Only successful expert episodes are kept. Training:
-openpi's flow-matching loss (`depthcache_jax.models.compute_loss`) with AdamW and a cosine
-schedule; the images go through the model's own SigLIP, so the whole policy is trained end to end.
-Actions are LIBERO-style 7-D commands already in [-1, 1] (the sim's convention), zero-padded to the
-model's 32 dims, so the normalisation is the identity and is recorded as such.
+One language-conditioned multi-task policy (the instruction selects the task, as in pi0.5), trained
+with openpi's flow-matching loss (`depthcache_jax.models.compute_loss`) end to end through its own
+SigLIP. Data come from `depthcache_jax.training.make_collector`: ``--envs`` environments under
+``vmap`` (task ids spread over ``--tasks`` by ``--task-weights``) run ``--calls`` model calls each
+in the receding-horizon loop, recording both cameras and the scripted expert's chunk at every
+visited state. The ``--rounds`` schedule is a list of ``beta:noise:steps``: collect one round
+executing the expert's chunk with probability ``beta`` (else the policy's, i.e. DAgger) plus
+Gaussian action noise (DART), add it to the dataset, then train ``steps`` updates on the union.
+Every round's episodes are summarised per task (success and where failures stopped); rounds with
+``beta = 0`` are on-policy evaluations of the policy trained so far. After the schedule, one more
+``beta = 0`` round on fresh seeds measures the final (EMA) policy.
 
-Run (GPU machine; a few minutes)::
+Training seeds are drawn from ``jax.random.key(--seed)`` folded with the round index (default
+seed 1_000_003); `experiments/eval_success.py` draws from ``split(key(0))``, so evaluation seeds are
+never training seeds.
 
-    python experiments/train_policy.py --task pick_place --episodes 256 --steps 4000
+Run (GPU machine; ≈ 8 minutes; writes the checkpoint as one .tar under --archive)::
 
-CPU smoke run (seconds; the model is not meant to succeed)::
+    python experiments/train_policy.py --archive $OUT/policy_small.tar
 
-    python experiments/train_policy.py --small
+CPU smoke run (tiny model, seconds; the policy is not meant to succeed)::
 
-Writes ``<out>/params`` (orbax, openpi layout: restorable with `load_openpi_params`),
-``<out>/policy.json`` (config name, task, resolution, loop settings, data and loss statistics,
-command, commit, device, date) and ``experiments/results/train_policy.md``.
+    python experiments/train_policy.py --small --out /tmp/policy
+
+Writes ``<out>/params`` (orbax, openpi layout: `load_openpi_params` restores it), ``<out>/policy.json``
+(config, tasks, loop settings, data, loss curve, per-round outcomes, command, commit, device,
+date) and ``experiments/results/train_policy.{md,json}``.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ import argparse
 import json
 import pathlib
 import sys
+import tarfile
 import time
 
 from depthcache_jax import xla_flags  # noqa: E402
@@ -36,7 +45,6 @@ xla_flags.configure()  # before any JAX computation
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import optax  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -44,173 +52,261 @@ sys.path.insert(0, str(ROOT))
 
 from common import provenance  # noqa: E402
 
-from configs import policy_small  # noqa: E402
-from depthcache_jax import models, sim  # noqa: E402
+from depthcache_jax import models, sim, training  # noqa: E402
 
-CAMERA_MAP = {"third_person": "base_0_rgb", "wrist": "left_wrist_0_rgb"}
-
-
-def make_collector(task, horizon: int, execute: int, num_chunks: int):
-    """A jitted, vmapped function: keys ``[B]`` → expert episodes of ``num_chunks`` chunks."""
-    policy = sim.expert(task.name, horizon)
-
-    def episode(key):
-        def chunk_step(state, index):
-            obs = task.observe(state)
-            chunk = policy(state, jax.random.fold_in(key, index))
-            state, _ = jax.lax.scan(lambda s, a: (task.step(s, a), None), state, chunk[:execute])
-            return state, (obs.rgb, chunk)
-
-        final, (rgb, chunks) = jax.lax.scan(chunk_step, task.reset(key), jnp.arange(num_chunks))
-        return rgb, chunks, task.success(final)
-
-    return jax.jit(jax.vmap(episode))
+DEFAULT_ROUNDS = "1:0.3:1500,0.5:0.15:1200,0.2:0.1:1200,0:0.05:1200,0:0:1200"
 
 
-def collect(
-    task, episodes: int, horizon: int, execute: int, batch: int, seed: int, keep_all: bool = False
-):
-    """Expert demonstrations: (rgb per camera ``[M, H, W, 3]``, chunks ``[M, H_a, 7]``), success.
-
-    Only successful episodes are kept unless ``keep_all`` (the CPU smoke run's short episodes).
-    """
-    num_chunks = -(-task.max_steps // execute)
-    collector = make_collector(task, horizon, execute, num_chunks)
-    rgbs, chunks, successes = [[] for _ in task.cameras], [], []
-    keys = jax.random.split(jax.random.key(seed), episodes)
-    for start in tqdm(range(0, episodes, batch), desc="collect", unit="batch"):
-        rgb, chunk, success = jax.device_get(collector(keys[start : start + batch]))
-        keep = np.ones_like(success) if keep_all else success
-        for camera, images in enumerate(rgb):
-            rgbs[camera].append(images[keep])
-        chunks.append(chunk[keep])
-        successes.append(success)
-    successes = np.concatenate(successes)
-    flat = lambda parts: np.concatenate(parts).reshape(-1, *parts[0].shape[2:])
-    return [flat(parts) for parts in rgbs], flat(chunks), successes
+def parse_rounds(text: str) -> list[tuple[float, float, int]]:
+    """``"beta:noise:steps,..."`` → ``[(beta, noise, steps), ...]`` with range checks."""
+    rounds = []
+    for part in text.split(","):
+        fields = part.strip().split(":")
+        if len(fields) != 3:
+            raise SystemExit(f"--rounds: {part!r} is not beta:noise:steps")
+        beta, noise, steps = float(fields[0]), float(fields[1]), int(fields[2])
+        if not (0.0 <= beta <= 1.0 and noise >= 0.0 and steps >= 0):
+            raise SystemExit(f"--rounds: {part!r} needs 0 <= beta <= 1, noise >= 0, steps >= 0")
+        rounds.append((beta, noise, steps))
+    return rounds
 
 
-def train(config, images, chunks, text, steps: int, batch: int, lr: float, seed: int):
-    """Flow-matching BC; returns params and the loss curve (mean per 100 steps)."""
-    params = models.init_params(config, jax.random.key(seed))
-    schedule = optax.warmup_cosine_decay_schedule(
-        0.0, lr, min(500, steps // 10 + 1), steps, lr / 20
+def spread_tasks(envs: int, weights: list[float]) -> np.ndarray:
+    """``[envs]`` task ids in proportion to ``weights`` (largest remainder), interleaved."""
+    share = np.asarray(weights, float) / np.sum(weights) * envs
+    counts = np.floor(share).astype(int)
+    counts[np.argsort(counts - share)[: envs - counts.sum()]] += 1
+    ids = np.concatenate([np.full(c, i) for i, c in enumerate(counts)])
+    return ids.astype(np.int32)
+
+
+def merge_outcomes(a: dict, b: dict) -> dict:
+    """Two `training.summarize` results over disjoint episodes, added up."""
+    out = {}
+    for name in a:
+        episodes = a[name]["episodes"] + b[name]["episodes"]
+        phases = {p: a[name]["phases"][p] + b[name]["phases"][p] for p in a[name]["phases"]}
+        wins = [(o["mean_steps_success"], o["phases"]["success"]) for o in (a[name], b[name])]
+        wins = [(m, n) for m, n in wins if n]
+        out[name] = {
+            "episodes": episodes,
+            "success_rate": phases["success"] / episodes if episodes else float("nan"),
+            "phases": phases,
+            "mean_steps_success": sum(m * n for m, n in wins) / sum(n for _, n in wins)
+            if wins
+            else float("nan"),
+        }
+    return out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    optimizer = optax.chain(
-        optax.clip_by_global_norm(1.0), optax.adamw(schedule, weight_decay=1e-4)
+    parser.add_argument("--tasks", default=",".join(sim.TASK_NAMES))
+    parser.add_argument("--task-weights", default="1,1,2,1", help="share of envs per task")
+    parser.add_argument("--model", default="policy_small", choices=("policy_small", "tiny"))
+    parser.add_argument("--envs", type=int, default=256, help="environments per round")
+    parser.add_argument(
+        "--calls", type=int, default=96, help="model calls per env per round (>= longest episode)"
     )
-    opt_state = optimizer.init(params)
-    actions = np.zeros((len(chunks), config.action_horizon, config.action_dim), np.float32)
-    actions[:, :, : chunks.shape[-1]] = chunks[:, : config.action_horizon]
-    text_tokens, text_mask = (jnp.asarray(np.broadcast_to(x, (batch, len(x)))) for x in text)
-    cameras = [CAMERA_MAP[name] for name in sim.CAMERAS]
-    data = [jnp.asarray(x) for x in images] + [jnp.asarray(actions)]
-
-    def loss_fn(params, frames, target, key):
-        tokens = models.encode_images(config, params, dict(zip(cameras, frames, strict=True)))
-        image_tokens, image_mask = models.concat_cameras(tokens)
-        loss = models.compute_loss(
-            config, params, image_tokens, image_mask, None, text_tokens, text_mask, target, key
-        )
-        return loss.mean()
-
-    @jax.jit
-    def update(params, opt_state, key):
-        pick, loss_key = jax.random.split(key)
-        index = jax.random.randint(pick, (batch,), 0, len(actions))
-        *frames, target = (x[index] for x in data)
-        loss, grads = jax.value_and_grad(loss_fn)(params, frames, target, loss_key)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss
-
-    curve, window = [], []
-    key = jax.random.key(seed + 1)
-    for step in tqdm(range(steps), desc="train", unit="step"):
-        params, opt_state, loss = update(params, opt_state, jax.random.fold_in(key, step))
-        window.append(loss)
-        if len(window) == 100 or step == steps - 1:
-            curve.append(float(np.mean(jax.device_get(window))))
-            window = []
-    return params, curve
-
-
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="pick_place", choices=sim.TASK_NAMES)
-    parser.add_argument("--episodes", type=int, default=256)
-    parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--rounds", default=DEFAULT_ROUNDS, help="beta:noise:steps,...")
+    parser.add_argument(
+        "--eval-rounds", type=int, default=2, help="final on-policy rounds of --envs (equal tasks)"
+    )
+    parser.add_argument("--dtype", default="bfloat16", help="compute dtype while training")
     parser.add_argument("--batch", type=int, default=128)
-    parser.add_argument("--collect-batch", type=int, default=64)
     parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--shift", type=int, default=3, help="random-shift augmentation (px)")
     parser.add_argument("--execute", type=int, default=5, help="actions executed per chunk")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default=None, help="checkpoint dir (default checkpoints/...)")
-    parser.add_argument("--small", action="store_true", help="CPU smoke run: tiny data, 20 steps")
+    parser.add_argument("--seed", type=int, default=1_000_003)
+    parser.add_argument("--time-budget", type=float, default=480.0, help="s; stop training after")
+    parser.add_argument("--out", default=None, help="checkpoint dir")
+    parser.add_argument("--archive", default=None, help="also write the checkpoint as this .tar")
+    parser.add_argument("--results", default=str(ROOT / "experiments" / "results"))
+    parser.add_argument("--small", action="store_true", help="CPU smoke run: tiny sizes")
     args = parser.parse_args(argv)
+    names = tuple(n.strip() for n in args.tasks.split(",") if n.strip())
+    weights = [float(w) for w in args.task_weights.split(",")][: len(names)]
+    if len(weights) != len(names):
+        raise SystemExit(f"--task-weights: need {len(names)} weights, got {args.task_weights!r}")
+    rounds = parse_rounds(args.rounds)
+    max_steps = None
     if args.small:
-        args.episodes, args.steps, args.batch, args.collect_batch = 2, 20, 8, 2
-    config = policy_small.get_config()
-    out = pathlib.Path(args.out or ROOT / "checkpoints" / f"policy_small_{args.task}")
-    task = sim.make(args.task, resolution=config.vision.image_size)
-    if args.small:
-        task = sim.make(args.task, resolution=config.vision.image_size, max_steps=20)
-    info = {"provenance": provenance(), "config": config.name, "task": args.task}
-
-    start = time.perf_counter()
-    images, chunks, successes = collect(
-        task,
-        args.episodes,
-        config.action_horizon,
-        args.execute,
-        args.collect_batch,
-        args.seed,
-        keep_all=args.small,
+        args.model, args.envs, args.calls, args.eval_rounds, args.batch = "tiny", 4, 3, 1, 4
+        args.dtype = "float32"
+        rounds = [(1.0, 0.3, 3), (0.0, 0.0, 2)]
+        max_steps = 10
+    model = models.get_config(args.model)
+    if args.model == "tiny":
+        model = model.replace(cameras=model.cameras[:2])
+    saved_model = model
+    model = model.replace(dtype=args.dtype)  # params stay float32 (param_dtype)
+    start_all = time.perf_counter()
+    bank = training.make_task_bank(
+        names,
+        resolution=model.vision.image_size,
+        max_token_len=model.max_token_len,
+        max_steps=max_steps,
     )
-    info["collect_s"] = round(time.perf_counter() - start, 1)
-    info["expert_success"] = float(successes.mean())
-    info["episodes_kept"] = int(successes.sum())
-    info["samples"] = int(len(chunks))
-    if len(chunks) == 0:
-        raise SystemExit("train_policy: no successful expert episode to learn from")
+    table = bank.arrays()
+    text = (table["text_tokens"], table["text_mask"])
+    collector = training.make_collector(bank, model, execute=args.execute, num_calls=args.calls)
+    total_steps = sum(steps for _, _, steps in rounds)
+    optimizer = training.make_optimizer(args.lr, total_steps)
+    params = models.init_params(model, jax.random.key(args.seed))
+    state = training.init_train_state(params, optimizer)
+    root_key = jax.random.key(args.seed)
+    task_ids = jnp.asarray(spread_tasks(args.envs, weights))
 
-    tokenizer = models.BuiltinTokenizer()
-    text = tokenizer.encode(task.instruction, max_len=config.max_token_len)
-    start = time.perf_counter()
-    params, curve = train(config, images, chunks, text, args.steps, args.batch, args.lr, args.seed)
-    info["train_s"] = round(time.perf_counter() - start, 1)
-    info["loss_curve_per_100_steps"] = [round(x, 5) for x in curve]
+    info = {
+        "provenance": provenance(),
+        "config": model.name,
+        "tasks": list(names),
+        "task_weights": weights,
+        "instructions": {t.name: t.instruction for t in bank.tasks},
+        "resolution": model.vision.image_size,
+        "horizon": model.action_horizon,
+        "execute": args.execute,
+        "cameras": dict(training.CAMERA_MAP),
+        "action_normalization": "identity (sim actions are already in [-1, 1]; dims 7..31 zero)",
+        "envs": args.envs,
+        "calls_per_round": args.calls,
+        "batch": args.batch,
+        "lr": args.lr,
+        "shift": args.shift,
+        "seed": args.seed,
+        "rounds": [],
+        "loss_curve_per_100_steps": [],
+    }
+    data, losses, steps_done, stopped_early = None, [], 0, False
+
+    def collect(round_index, beta, noise, ids, params):
+        keys = jax.random.split(jax.random.fold_in(root_key, round_index), ids.shape[0])
+        start = time.perf_counter()
+        samples, stats = collector(params, ids, keys, jnp.float32(beta), jnp.float32(noise))
+        samples = jax.block_until_ready(training.flatten(samples))
+        return (
+            samples,
+            training.summarize(jax.device_get(stats), names),
+            time.perf_counter() - start,
+        )
+
+    for index, (beta, noise, steps) in enumerate(rounds):
+        samples, outcome, collect_s = collect(index, beta, noise, task_ids, state.ema)
+        if data is None:
+            data = training.empty_dataset(samples, samples.chunk.shape[0] * len(rounds))
+        data = training.append(data, samples)
+        record = {
+            "round": index,
+            "beta": beta,
+            "noise": noise,
+            "collect_s": round(collect_s, 1),
+            "samples_total": int(data.size),
+            "outcome": outcome,
+        }
+        print(
+            f"round {index} (beta {beta}, noise {noise}): {collect_s:.1f} s, "
+            f"{int(data.size)} samples; success "
+            + ", ".join(f"{n} {o['success_rate']:.2f}" for n, o in outcome.items()),
+            flush=True,
+        )
+        start = time.perf_counter()
+        window = []
+        for _ in tqdm(range(steps), desc=f"train round {index}", unit="step", mininterval=5):
+            key = jax.random.fold_in(jax.random.fold_in(root_key, 1 << 24), steps_done)
+            state, loss = training.train_step(
+                model, optimizer, state, data, text, key, batch=args.batch, shift=args.shift
+            )
+            steps_done += 1
+            window.append(loss)
+            if len(window) == 100:
+                losses.append(float(np.mean(jax.device_get(window))))
+                window = []
+            if time.perf_counter() - start_all > args.time_budget:
+                stopped_early = True
+                break
+        if window:
+            losses.append(float(np.mean(jax.device_get(window))))
+        record["train_steps"] = steps
+        record["train_s"] = round(time.perf_counter() - start, 1)
+        record["loss_last_100"] = losses[-1] if losses else None
+        info["rounds"].append(record)
+        if stopped_early:
+            print(f"time budget {args.time_budget} s reached after {steps_done} steps", flush=True)
+            break
+
+    eval_ids = jnp.asarray(spread_tasks(args.envs, [1.0] * len(names)))
+    final, eval_s = None, 0.0
+    for extra in range(args.eval_rounds):
+        _, outcome, seconds = collect(len(rounds) + 1000 + extra, 0.0, 0.0, eval_ids, state.ema)
+        final = outcome if final is None else merge_outcomes(final, outcome)
+        eval_s += seconds
+    print(
+        "final on-policy round (fresh training-stream seeds): "
+        + ", ".join(f"{n} {o['success_rate']:.3f} of {o['episodes']}" for n, o in final.items()),
+        flush=True,
+    )
     info.update(
-        instruction=task.instruction,
-        resolution=config.vision.image_size,
-        horizon=config.action_horizon,
-        execute=args.execute,
-        cameras=dict(CAMERA_MAP),
-        action_normalization="identity (sim actions are already in [-1, 1]; dims 7..31 zero)",
-        steps=args.steps,
-        batch=args.batch,
-        lr=args.lr,
+        steps=steps_done,
+        stopped_early=stopped_early,
+        final_outcome=final,
+        final_collect_s=round(eval_s, 1),
+        loss_curve_per_100_steps=[round(x, 5) for x in losses],
+        wall_s=round(time.perf_counter() - start_all, 1),
     )
-    models.save_params(out, params, overwrite=True)
-    (out / "policy.json").write_text(json.dumps(info, indent=2))
-    results = ROOT / "experiments" / "results"
-    results.mkdir(parents=True, exist_ok=True)
+    info["dtype_trained"] = args.dtype
+    out = pathlib.Path(args.out or ROOT / "depthcache_jax" / "checkpoints" / saved_model.name)
+    models.save_params(out, state.ema, overwrite=True)
+    (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
+    if args.archive:
+        with tarfile.open(args.archive, "w") as archive:
+            archive.add(out, arcname=out.name)
+    results = pathlib.Path(args.results)
     if not args.small:
-        lines = [
-            f"# Small policy: behaviour cloning on the `{args.task}` expert",
-            "",
-            *(f"- {k}: `{v}`" for k, v in info["provenance"].items()),
-            "",
-            "| episodes (kept) | expert success | samples | steps | batch | final loss | collect s | train s |",
-            "|---|---|---|---|---|---|---|---|",
-            f"| {args.episodes} ({info['episodes_kept']}) | {info['expert_success']:.3f} | "
-            f"{info['samples']} | {args.steps} | {args.batch} | {curve[-1]:.4f} | "
-            f"{info['collect_s']} | {info['train_s']} |",
-            "",
-            f"Loss per 100 steps: {info['loss_curve_per_100_steps']}",
-        ]
-        (results / "train_policy.md").write_text("\n".join(lines) + "\n")
-    print(json.dumps({k: v for k, v in info.items() if k != "loss_curve_per_100_steps"}, indent=2))
-    print(f"loss: first {curve[0]:.4f} -> last {curve[-1]:.4f}; saved {out}")
+        results.mkdir(parents=True, exist_ok=True)
+        (results / "train_policy.json").write_text(json.dumps(info, indent=2) + "\n")
+        (results / "train_policy.md").write_text(render_markdown(info))
+    print(f"saved {out} ({steps_done} steps, {info['wall_s']} s)")
+    return info
+
+
+def render_markdown(info: dict) -> str:
+    """The results page: provenance, per-round outcomes and failure phases, loss curve."""
+    lines = [
+        "# Small policy: one multi-task policy, expert data + DAgger",
+        "",
+        *(f"- {k}: `{v}`" for k, v in info["provenance"].items()),
+        f"- tasks: {', '.join(info['tasks'])} (env weights {info['task_weights']}), "
+        f"{info['envs']} envs × {info['calls_per_round']} calls per round, "
+        f"execute {info['execute']} of {info['horizon']}",
+        f"- batch {info['batch']}, lr {info['lr']}, shift augmentation {info['shift']} px, "
+        f"{info['steps']} updates, wall {info['wall_s']} s"
+        + (" (stopped by the time budget)" if info["stopped_early"] else ""),
+        "",
+        "Success is over the episodes that *ended* within a round (auto-reset), on training-stream "
+        "seeds; the held-out evaluation is `eval_success`. Phases say where failed episodes "
+        "stopped.",
+        "",
+        "| round | β | noise | samples | task | episodes | success | "
+        + " | ".join(training.PHASES[1:])
+        + " | unfinished |",
+        "|---|---|---|---|---|---|---|" + "---|" * len(training.PHASES),
+    ]
+    rows = [
+        (r["round"], r["beta"], r["noise"], r["samples_total"], r["outcome"])
+        for r in info["rounds"]
+    ]
+    rows.append(("final", 0.0, 0.0, "", info["final_outcome"]))
+    for index, beta, noise, samples, outcome in rows:
+        for name, o in outcome.items():
+            phases = " | ".join(str(o["phases"][p]) for p in (*training.PHASES[1:], "unfinished"))
+            lines.append(
+                f"| {index} | {beta} | {noise} | {samples} | {name} | {o['episodes']} | "
+                f"{o['success_rate']:.3f} | {phases} |"
+            )
+    lines += ["", f"Loss per 100 steps: {info['loss_curve_per_100_steps']}", ""]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,452 @@
+"""Training the small pi0.5-style policy: multi-task data collection with DAgger, and flow-matching BC.
+
+The scripted expert (`depthcache_jax.sim.experts`) is a pure function of the sim state, so the
+states a *policy* visits can be relabelled by the expert for free (DAgger, Ross et al. 2011): a
+collection round runs ``B`` environments under ``vmap`` for ``T`` model calls inside one
+``lax.scan`` (the same receding-horizon loop as `depthcache_jax.rollout`: render both cameras,
+choose a chunk, execute its first ``execute`` actions, auto-reset on success or timeout) and records,
+at every call, both cameras' RGB and the expert's chunk for that state. Which chunk is *executed* is
+the mixture of DAgger: with probability ``beta`` (per call) the expert's, else the policy's. With
+``beta = 1`` a round is plain behaviour-cloning data; ``action_noise`` adds a Gaussian offset to the
+executed actions of a random 30 % of the calls (DART, Laskey et al. 2017), so even expert rounds
+visit off-trajectory states whose labels teach recovery. With ``beta = 0`` a round is an on-policy evaluation on fresh seeds.
+
+All tasks share one compile: the task is data (`TaskBank` arrays indexed by a per-environment task
+id — plan, perturbation switch, episode length and instruction tokens), because `sim` keeps every
+task's plan in the `EnvState`. One language-conditioned policy learns all tasks; the instruction
+selects the task, as in pi0.5.
+
+Every episode that ends (success or timeout) is classified by where it stopped
+(`failure_phase`): ``success``, ``approach``, ``grasp``, ``lift``, ``transport``, ``release`` or
+``perturbation recovery`` (a ``perturb`` episode that failed before grasping after the push).
+
+Example (CPU, tiny sizes)::
+
+    bank = make_task_bank(("pick_place", "sort"), resolution=32, max_steps=20)
+    collector = make_collector(bank, model, execute=5, num_calls=4)
+    data, stats = collector(params, task_ids, keys, beta=1.0, action_noise=0.1)
+    state = init_train_state(model, params, make_optimizer(1e-3, 100))
+    state, loss = train_step(model, optimizer, state, batch, key)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from depthcache_jax import models, sim
+from depthcache_jax.sim import tasks as sim_tasks
+from depthcache_jax.sim.experts import expert_chunk
+from depthcache_jax.sim.scene import CUBE_HALF
+
+#: Sim camera → model camera, in observation order (as `depthcache_jax.rollout.CAMERA_MAP`).
+CAMERA_MAP = {"third_person": "base_0_rgb", "wrist": "left_wrist_0_rgb"}
+#: The sim executes the first 7 dims of the model's (padded) action vector (LIBERO layout).
+SIM_ACTION_DIM = 7
+#: Share of model calls whose executed actions get the ``action_noise`` offset while collecting.
+NOISY_CALLS = 0.3
+#: Where an episode stopped, by code (`failure_phase`).
+PHASES = (
+    "success",
+    "approach",
+    "grasp",
+    "lift",
+    "transport",
+    "release",
+    "perturbation recovery",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskBank:
+    """Static table of the tasks one collector serves (hashable; arrays are built on use).
+
+    Attributes:
+      names: task names (`sim.TASK_NAMES`), indexed by task id.
+      tasks: the `sim.Task` of each name (same scene, resolution and substeps).
+      text: per task, ``(tokens, mask)`` of its instruction as tuples (built-in tokenizer).
+    """
+
+    names: tuple[str, ...]
+    tasks: tuple[Any, ...]
+    text: tuple[tuple[tuple[int, ...], tuple[bool, ...]], ...]
+
+    @property
+    def template(self):
+        """The first task: every task shares its step/observe/success code and resolution."""
+        return self.tasks[0]
+
+    def arrays(self) -> dict[str, jax.Array]:
+        """The bank as arrays indexed by task id (plan, push switch, text, episode length)."""
+        return {
+            "plan_obj": jnp.asarray([t.plan_obj for t in self.tasks], jnp.int32),
+            "plan_dest": jnp.asarray([t.plan_dest for t in self.tasks], jnp.int32),
+            "perturb": jnp.asarray([t.perturb for t in self.tasks], bool),
+            "max_steps": jnp.asarray([t.max_steps for t in self.tasks], jnp.int32),
+            "text_tokens": jnp.asarray([tokens for tokens, _ in self.text], jnp.int32),
+            "text_mask": jnp.asarray([mask for _, mask in self.text], bool),
+        }
+
+
+def make_task_bank(
+    names: tuple[str, ...],
+    *,
+    resolution: int,
+    max_token_len: int,
+    max_steps: int | None = None,
+    tokenizer=None,
+) -> TaskBank:
+    """A `TaskBank` of ``names`` rendered at ``resolution`` with instructions of ``max_token_len``."""
+    if not names:
+        raise ValueError("make_task_bank: names is empty")
+    unknown = sorted(set(names) - set(sim.TASK_NAMES))
+    if unknown:
+        raise ValueError(f"make_task_bank: unknown task(s) {unknown}; known: {sim.TASK_NAMES}")
+    tokenizer = models.BuiltinTokenizer() if tokenizer is None else tokenizer
+    tasks = tuple(sim.make(n, resolution=resolution, max_steps=max_steps) for n in names)
+    text = []
+    for task in tasks:
+        tokens, mask = tokenizer.encode(task.instruction, max_len=max_token_len)
+        text.append((tuple(int(x) for x in tokens), tuple(bool(x) for x in mask)))
+    return TaskBank(names=tuple(names), tasks=tasks, text=tuple(text))
+
+
+def reset_task(bank: TaskBank, task_id: jax.Array, key: jax.Array) -> sim.EnvState:
+    """A fresh episode of task ``task_id`` (traced): the plan and push switch come from the bank."""
+    table = bank.arrays()
+    state = sim_tasks.reset_state(
+        bank.template.scene, key, table["plan_obj"][task_id], table["plan_dest"][task_id], True
+    )
+    push = table["perturb"][task_id]
+    return state.replace(push_vec=state.push_vec * push, pushed=~push)
+
+
+def failure_phase(scene, state: sim.EnvState, perturbed_task: jax.Array) -> jax.Array:
+    """int32 index into `PHASES`: where an episode in ``state`` stands (or stopped).
+
+    The current stage is the first whose cube is not at its destination. ``approach``: the gripper
+    is not yet around that cube; ``grasp``: around it but not holding it; ``lift``: holding it
+    below 1 cm of lift; ``transport``: carrying it; ``release``: every cube placed but the gripper
+    not yet open. A ``perturb`` episode that stops in approach or grasp after the push counts as
+    ``perturbation recovery``.
+    """
+    data = state.data
+    done = sim_tasks.stage_done(scene, state)
+    stage = jnp.argmax(~done)
+    obj = jnp.maximum(state.plan_obj[stage], 0)
+    cube = sim_tasks.cube_positions(scene, data)[obj]
+    held = sim_tasks.grasped(scene, data)[obj]
+    ee = data.qpos[0:3]
+    around = (jnp.linalg.norm(ee[:2] - cube[:2]) < 0.02) & (jnp.abs(ee[2] - cube[2]) < 0.03)
+    lifted = cube[2] > CUBE_HALF + 0.01
+    phase = jnp.where(
+        jnp.all(done),
+        5,
+        jnp.where(held, jnp.where(lifted, 4, 3), jnp.where(around, 2, 1)),
+    )
+    phase = jnp.where(perturbed_task & state.pushed & (phase <= 2), 6, phase)
+    return jnp.where(sim_tasks.success(scene, state), 0, phase).astype(jnp.int32)
+
+
+@struct.dataclass
+class Samples:
+    """Training samples, one per model call (leading axes ``[..]`` flattened by the caller).
+
+    Attributes:
+      rgb: tuple per camera of ``[.., H, W, 3]`` uint8 images (`CAMERA_MAP` order).
+      chunk: ``[.., H_a, 7]`` float32 expert action chunk for that state (the label).
+      task: ``[..]`` int32 task id into the `TaskBank`.
+    """
+
+    rgb: tuple[jax.Array, ...]
+    chunk: jax.Array
+    task: jax.Array
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Per model call: whether an episode ended there and how (``[T, B]`` from a collector).
+
+    Attributes:
+      done: bool, an episode ended with this call.
+      phase: int32 `failure_phase` code at that end (0 = success).
+      task: int32 task id of the environment.
+      steps: int32 control steps the ended episode took.
+      episode: int32 index of the episode within its environment (0 = the first).
+    """
+
+    done: jax.Array
+    phase: jax.Array
+    task: jax.Array
+    steps: jax.Array
+    episode: jax.Array
+
+
+def policy_chunk(model, params, text_tokens, text_mask, rgb: tuple, key) -> jax.Array:
+    """The policy's ``[H, 7]`` chunk for one observation (all image tokens, uncompressed)."""
+    images = {CAMERA_MAP[c]: image[None] for c, image in zip(sim.CAMERAS, rgb, strict=True)}
+    tokens, mask = models.concat_cameras(models.encode_images(model, params, images))
+    actions, _ = models.sample_actions(
+        model, params, tokens, mask, None, text_tokens[None], text_mask[None], key
+    )
+    return actions[0, :, :SIM_ACTION_DIM].astype(jnp.float32)
+
+
+def make_collector(bank: TaskBank, model, *, execute: int, num_calls: int):
+    """A jitted collector ``(params, task_ids [B], keys [B], beta, action_noise) -> (Samples, stats)``.
+
+    Runs ``num_calls`` model calls per environment (see the module docstring). ``Samples`` and
+    `EpisodeStats` come with leading ``[num_calls, B]`` axes. ``beta`` and ``action_noise`` are
+    traced, so every round of a DAgger schedule reuses one compile.
+    """
+    horizon = model.action_horizon
+    if not 1 <= execute <= horizon:
+        raise ValueError(f"make_collector: need 1 <= execute <= H={horizon}, got {execute}")
+    template = bank.template
+
+    def one_env(params, task_id, key, beta, action_noise):
+        table = bank.arrays()
+        text_tokens, text_mask = table["text_tokens"][task_id], table["text_mask"][task_id]
+        max_calls = -(-table["max_steps"][task_id] // execute)
+        perturbed = table["perturb"][task_id]
+
+        def fresh(episode):
+            return reset_task(bank, task_id, jax.random.fold_in(key, episode))
+
+        def body(carry, index):
+            env, episode, call = carry
+            call_key = jax.random.fold_in(jax.random.fold_in(key, 1 << 20), index)
+            mix_key, noise_key, sample_key = jax.random.split(call_key, 3)
+            obs = template.observe(env)
+            label = expert_chunk(env, sample_key, horizon)
+            own = policy_chunk(model, params, text_tokens, text_mask, obs.rgb, sample_key)
+            use_expert = jax.random.uniform(mix_key) < beta
+            executed = jnp.where(use_expert, label, own)
+            # DART-style perturbation: on a random NOISY_CALLS share of the calls, one constant
+            # offset for the whole executed prefix (a drift the next call must correct). i.i.d.
+            # per-step noise instead keeps the hand from ever settling within the expert's 6 mm
+            # alignment tolerance, and the expert itself then never grasps.
+            gate_key, noise_key = jax.random.split(noise_key)
+            offset = action_noise * jax.random.normal(noise_key, (SIM_ACTION_DIM,))
+            offset = offset * jnp.asarray([1, 1, 1, 0, 0, 1, 0], jnp.float32)  # no roll/pitch/grip
+            offset = offset * (jax.random.uniform(gate_key) < NOISY_CALLS)
+            executed = jnp.clip(executed + offset, -1.0, 1.0)
+
+            def act(state, action):
+                state = template.step(state, action)
+                return state, template.success(state)
+
+            env, solved = jax.lax.scan(act, env, executed[:execute])
+            solved = solved.any()
+            call = call + 1
+            done = solved | (call >= max_calls)
+            stats = EpisodeStats(
+                done=done,
+                phase=failure_phase(template.scene, env, perturbed),
+                task=task_id,
+                steps=env.step,
+                episode=episode,
+            )
+            sample = Samples(rgb=tuple(obs.rgb), chunk=label, task=task_id)
+            nxt_env = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh(episode + 1), env)
+            carry = (nxt_env, jnp.where(done, episode + 1, episode), jnp.where(done, 0, call))
+            return carry, (sample, stats)
+
+        init = (fresh(0), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+        _, (samples, stats) = jax.lax.scan(body, init, jnp.arange(num_calls))
+        return samples, stats
+
+    batched = jax.vmap(one_env, in_axes=(None, 0, 0, None, None), out_axes=1)
+    return jax.jit(batched)
+
+
+def summarize(stats: EpisodeStats, names: tuple[str, ...]) -> dict:
+    """Host-side per-task outcomes of each environment's *first* episode in a round.
+
+    Only first episodes count: later ones are cut off by the round's end, which would bias the
+    rate towards quick successes. With ``num_calls`` ≥ the longest episode every first episode
+    ends; any that did not are counted as ``unfinished`` (and as failures).
+    """
+    first = np.asarray(stats.episode) == 0
+    done = np.asarray(stats.done) & first
+    unfinished = ~done.any(axis=0)  # [B]: the first episode never ended
+    env_task = np.asarray(stats.task)[0]
+    phase = np.asarray(stats.phase)[done]
+    task = np.asarray(stats.task)[done]
+    steps = np.asarray(stats.steps)[done]
+    out = {}
+    for index, name in enumerate(names):
+        mine = task == index
+        counts = {p: int(np.sum(phase[mine] == code)) for code, p in enumerate(PHASES)}
+        counts["unfinished"] = int(np.sum(unfinished & (env_task == index)))
+        episodes = int(mine.sum()) + counts["unfinished"]
+        out[name] = {
+            "episodes": episodes,
+            "success_rate": counts["success"] / episodes if episodes else float("nan"),
+            "phases": counts,
+            "mean_steps_success": float(steps[mine & (phase == 0)].mean())
+            if counts["success"]
+            else float("nan"),
+        }
+    return out
+
+
+def flatten(samples: Samples) -> Samples:
+    """``[T, B, ...]`` → ``[T·B, ...]`` on every leaf."""
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), samples)
+
+
+@struct.dataclass
+class Dataset:
+    """The aggregated samples of all rounds in a fixed-capacity buffer (one compile of
+    `train_step` whatever the number of rounds).
+
+    Attributes:
+      samples: `Samples` with a leading ``[capacity]`` axis; rows ``>= size`` are unused.
+      size: int32 rows filled.
+    """
+
+    samples: Samples
+    size: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        return self.samples.chunk.shape[0]
+
+
+def empty_dataset(like: Samples, capacity: int) -> Dataset:
+    """A `Dataset` of ``capacity`` zero rows shaped like the flattened ``like``."""
+    zeros = jax.tree.map(lambda x: jnp.zeros((capacity, *x.shape[1:]), x.dtype), like)
+    return Dataset(samples=zeros, size=jnp.zeros((), jnp.int32))
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def append(dataset: Dataset, samples: Samples) -> Dataset:
+    """DAgger's dataset union: ``samples`` (flattened) written after the filled rows.
+
+    Raises at trace time if the rows cannot fit (nothing is dropped silently): the caller sizes
+    the buffer for its whole schedule.
+    """
+    rows = samples.chunk.shape[0]
+    if rows > dataset.capacity:
+        raise ValueError(f"append: {rows} samples exceed the dataset capacity {dataset.capacity}")
+    start = jnp.minimum(dataset.size, dataset.capacity - rows)
+    put = lambda buf, new: jax.lax.dynamic_update_slice_in_dim(buf, new, start, 0)
+    return Dataset(samples=jax.tree.map(put, dataset.samples, samples), size=start + rows)
+
+
+# ---- flow-matching behaviour cloning ------------------------------------------------------------
+
+
+@struct.dataclass
+class TrainState:
+    """Optimiser state of BC training.
+
+    Attributes:
+      params: the model params being trained.
+      ema: exponential moving average of ``params`` (what is evaluated and saved).
+      opt_state: the optax state.
+      step: int32 updates done.
+    """
+
+    params: Any
+    ema: Any
+    opt_state: Any
+    step: jax.Array
+
+
+def make_optimizer(lr: float, steps: int, weight_decay: float = 1e-4):
+    """AdamW with warmup + cosine decay to lr/20 and global-norm clipping at 1."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        0.0, lr, min(500, steps // 10 + 1), max(steps, 1), lr / 20
+    )
+    return optax.chain(
+        optax.clip_by_global_norm(1.0), optax.adamw(schedule, weight_decay=weight_decay)
+    )
+
+
+def init_train_state(params, optimizer) -> TrainState:
+    """Fresh optimiser state; the EMA starts at ``params``."""
+    return TrainState(
+        params=params, ema=params, opt_state=optimizer.init(params), step=jnp.zeros((), jnp.int32)
+    )
+
+
+def loss_fn(model, params, rgb: tuple, chunk, text_tokens, text_mask, key) -> jax.Array:
+    """Mean flow-matching loss of a batch: ``rgb`` per camera ``[B, H, W, 3]`` uint8, ``chunk``
+    ``[B, H_a, 7]`` expert actions (zero-padded to the model's action dim), text ``[B, L]``."""
+    images = {CAMERA_MAP[c]: image for c, image in zip(sim.CAMERAS, rgb, strict=True)}
+    tokens, mask = models.concat_cameras(models.encode_images(model, params, images))
+    actions = jnp.zeros((chunk.shape[0], model.action_horizon, model.action_dim), jnp.float32)
+    actions = actions.at[:, :, : chunk.shape[-1]].set(chunk[:, : model.action_horizon])
+    loss = models.compute_loss(
+        model, params, tokens, mask, None, text_tokens, text_mask, actions, key
+    )
+    return loss.mean()
+
+
+def augment(rgb: jax.Array, key: jax.Array, shift: int) -> jax.Array:
+    """Random translation by up to ``shift`` pixels per image (edge padding), ``[B, H, W, 3]``."""
+    if shift <= 0:
+        return rgb
+    batch, height, width, _ = rgb.shape
+    padded = jnp.pad(rgb, ((0, 0), (shift, shift), (shift, shift), (0, 0)), mode="edge")
+    offsets = jax.random.randint(key, (batch, 2), 0, 2 * shift + 1)
+    crop = lambda image, o: jax.lax.dynamic_slice(image, (o[0], o[1], 0), (height, width, 3))
+    return jax.vmap(crop)(padded, offsets)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "optimizer", "batch", "ema_decay", "shift"))
+def train_step(
+    model,
+    optimizer,
+    state: TrainState,
+    data: Dataset,
+    text: tuple[jax.Array, jax.Array],
+    key: jax.Array,
+    *,
+    batch: int,
+    ema_decay: float = 0.999,
+    shift: int = 0,
+) -> tuple[TrainState, jax.Array]:
+    """One AdamW update on ``batch`` samples drawn uniformly from ``data`` (on device).
+
+    Args:
+      model: the `ModelConfig` (static).
+      optimizer: the optax transformation (static, hashable).
+      state: the `TrainState`.
+      data: the aggregated `Dataset` (on device); rows are drawn from its filled part.
+      text: ``(tokens [T, L], mask [T, L])`` per task id.
+      key: PRNG key of this step (sampling, augmentation, flow-matching noise and time).
+      batch: samples per update.
+      ema_decay: EMA decay of the evaluated params (warmed up as ``min(decay, (1+t)/(10+t))``).
+      shift: random-translation augmentation in pixels (0: none).
+
+    Returns:
+      ``(state, loss)``.
+    """
+    pick, aug_key, loss_key = jax.random.split(key, 3)
+    samples = data.samples
+    index = jax.random.randint(pick, (batch,), 0, jnp.maximum(data.size, 1))
+    rgb = tuple(
+        augment(x[index], k, shift)
+        for x, k in zip(samples.rgb, jax.random.split(aug_key, len(samples.rgb)), strict=True)
+    )
+    task = samples.task[index]
+    chunk = samples.chunk[index]
+    loss, grads = jax.value_and_grad(
+        lambda p: loss_fn(model, p, rgb, chunk, text[0][task], text[1][task], loss_key)
+    )(state.params)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    step = state.step.astype(jnp.float32)
+    decay = jnp.minimum(ema_decay, (1.0 + step) / (10.0 + step))
+    ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema, params)
+    return TrainState(params=params, ema=ema, opt_state=opt_state, step=state.step + 1), loss
