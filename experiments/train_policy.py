@@ -54,7 +54,7 @@ from common import provenance  # noqa: E402
 
 from depthcache_jax import models, sim, training  # noqa: E402
 
-DEFAULT_ROUNDS = "1:0.3:1500,0.5:0.15:1200,0.2:0.1:1200,0:0.05:1200,0:0:1200"
+DEFAULT_ROUNDS = "1:0.3:1500,0.7:0.15:1200,0.4:0.1:1200,0.2:0.05:1200,0:0:1400"
 
 
 def parse_rounds(text: str) -> list[tuple[float, float, int]]:

@@ -11,10 +11,12 @@ destination, `depthcache_jax.sim.tasks.stage_done`):
 
 1. gripper closed but not holding the stage's cube (just placed the previous one, or a failed
    grasp): hold position and open;
-2. not holding it: rise to a safe height if low, move over the cube while turning the yaw to the
-   cube's nearest face, descend to the cube's centre, close;
-3. holding it: lift to the carry height, move over the destination (a per-stage spot in the bin, or
-   the top of the support cube), descend; the stage then counts as done and phase 1 releases it;
+2. not holding it: rise to a safe height if low and far, move over the cube while turning the yaw
+   to the cube's nearest face and descending through a funnel (the height above the cube shrinks
+   with the xy and yaw errors, `_funnel`), close once aligned at the cube's centre;
+3. holding it: lift to the carry height if low and far, move over the destination (a per-stage
+   spot in the bin, or the top of the support cube) descending through the same funnel; the stage
+   then counts as done and phase 1 releases it;
 4. all stages done: open, then rise.
 
 All tasks share this state machine because the plan (which cube goes where) is data in the state.
@@ -51,9 +53,25 @@ APPROACH_DZ = 0.09
 BIN_RELEASE_Z = 0.035
 #: Per-stage drop spots in the bin (offsets from its centre, m), so sorted cubes do not pile up.
 BIN_SPOTS = np.array([[-0.035, -0.035], [0.035, 0.0], [-0.035, 0.035]], np.float32)
-#: Alignment tolerances before descending (m, rad).
-XY_TOL = 0.006
-YAW_TOL = 0.05
+#: Alignment tolerances (m, rad) within which the gripper closes on a cube.
+XY_TOL = 0.008
+YAW_TOL = 0.1
+#: The descent funnel: the height above the goal scales with the xy error over this span (m), and
+#: with the yaw error over `FUNNEL_YAW` (rad), both past their tolerance.
+FUNNEL_XY = 0.02
+FUNNEL_YAW = 0.3
+
+
+def _funnel(xy_err, yaw_err):
+    """Height fraction in ``[0, 1]`` above the goal: 0 once aligned, 1 when far off.
+
+    A descent that waits for a hard alignment threshold (the first expert's) is not imitable: a
+    vision policy cannot tell 5 mm from 7 mm error, so its DAgger labels said "hover and nudge"
+    forever. With a funnel, the label's height varies smoothly with the error.
+    """
+    xy = (xy_err - XY_TOL / 2) / FUNNEL_XY
+    yaw = (yaw_err - YAW_TOL / 2) / FUNNEL_YAW
+    return jnp.clip(jnp.maximum(xy, yaw), 0.0, 1.0)
 
 
 def _wrap_quarter(angle):
@@ -88,33 +106,28 @@ def _waypoint(state: EnvState):
         support + jnp.array([0.0, 0.0, 2 * CUBE_HALF + 0.004]),
     )
 
-    # Phase 3: carry.
+    # Phase 3: carry. Lift first when low and far; then fly over the destination while the height
+    # follows the funnel (descend as the xy error shrinks).
     d_err = jnp.linalg.norm(ee[:2] - dest_pt[:2])
-    lift_first = (ee[2] < CARRY_Z - 0.02) & (d_err > 0.03)
+    lift_first = (ee[2] < CARRY_Z - 0.02) & (d_err > FUNNEL_XY + XY_TOL)
+    carry_s = _funnel(d_err, 0.0)
     carry = jnp.where(
-        d_err > XY_TOL,
-        jnp.where(
-            lift_first,
-            jnp.array([ee[0], ee[1], CARRY_Z]),
-            jnp.concatenate([dest_pt[:2], jnp.array([CARRY_Z])]),
-        ),
-        dest_pt,
+        lift_first,
+        jnp.array([ee[0], ee[1], CARRY_Z]),
+        jnp.concatenate([dest_pt[:2], (dest_pt[2] + carry_s * (CARRY_Z - dest_pt[2]))[None]]),
     )
 
     # Phase 2: approach, align, descend, close.
     yaw_goal = yaw + _wrap_quarter(cube_yaws(scene, data)[obj] - yaw)
     o_err = jnp.linalg.norm(ee[:2] - cube[:2])
+    yaw_err = jnp.abs(yaw_goal - yaw)
     approach_z = cube[2] + APPROACH_DZ
-    aligned = (o_err < XY_TOL) & (jnp.abs(yaw_goal - yaw) < YAW_TOL)
-    rise_first = (ee[2] < approach_z - 0.02) & (o_err > 0.02)
+    aligned = (o_err < XY_TOL) & (yaw_err < YAW_TOL)
+    rise_first = (ee[2] < approach_z - 0.02) & (o_err > FUNNEL_XY + XY_TOL)
     approach = jnp.where(
-        aligned,
-        cube,
-        jnp.where(
-            rise_first,
-            jnp.array([ee[0], ee[1], approach_z]),
-            jnp.concatenate([cube[:2], approach_z[None]]),
-        ),
+        rise_first,
+        jnp.array([ee[0], ee[1], approach_z]),
+        jnp.concatenate([cube[:2], (cube[2] + _funnel(o_err, yaw_err) * APPROACH_DZ)[None]]),
     )
     close_now = aligned & (jnp.abs(ee[2] - cube[2]) < 0.008)
 
