@@ -155,6 +155,18 @@ def failure_phase(scene, state: sim.EnvState, perturbed_task: jax.Array) -> jax.
     return jnp.where(sim_tasks.success(scene, state), 0, phase).astype(jnp.int32)
 
 
+def stage_error(scene, state: sim.EnvState) -> jax.Array:
+    """``[3]``: xy distance, height difference and quarter-turn yaw error, hand to stage cube."""
+    data = state.data
+    stage = jnp.argmax(~sim_tasks.stage_done(scene, state))
+    obj = jnp.maximum(state.plan_obj[stage], 0)
+    cube = sim_tasks.cube_positions(scene, data)[obj]
+    turn = sim_tasks.cube_yaws(scene, data)[obj] - data.qpos[3]
+    yaw = jnp.abs(jnp.mod(turn + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4)
+    ee = data.qpos[0:3]
+    return jnp.stack([jnp.linalg.norm(ee[:2] - cube[:2]), ee[2] - cube[2], yaw]).astype(jnp.float32)
+
+
 @struct.dataclass
 class Samples:
     """Training samples, one per model call (leading axes ``[..]`` flattened by the caller).
@@ -180,6 +192,8 @@ class EpisodeStats:
       task: int32 task id of the environment.
       steps: int32 control steps the ended episode took.
       episode: int32 index of the episode within its environment (0 = the first).
+      error: ``[3]`` float32 the hand's xy distance (m), height above (m) and yaw error (rad,
+        modulo a quarter turn) to the current stage's cube: why an approach stalled.
     """
 
     done: jax.Array
@@ -187,6 +201,7 @@ class EpisodeStats:
     task: jax.Array
     steps: jax.Array
     episode: jax.Array
+    error: jax.Array
 
 
 def policy_chunk(model, params, text_tokens, text_mask, rgb: tuple, key) -> jax.Array:
@@ -253,6 +268,7 @@ def make_collector(bank: TaskBank, model, *, execute: int, num_calls: int):
                 task=task_id,
                 steps=env.step,
                 episode=episode,
+                error=stage_error(template.scene, env),
             )
             sample = Samples(rgb=tuple(obs.rgb), chunk=label, task=task_id)
             nxt_env = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh(episode + 1), env)
@@ -281,16 +297,22 @@ def summarize(stats: EpisodeStats, names: tuple[str, ...]) -> dict:
     phase = np.asarray(stats.phase)[done]
     task = np.asarray(stats.task)[done]
     steps = np.asarray(stats.steps)[done]
+    error = np.asarray(stats.error)[done]
     out = {}
     for index, name in enumerate(names):
         mine = task == index
         counts = {p: int(np.sum(phase[mine] == code)) for code, p in enumerate(PHASES)}
         counts["unfinished"] = int(np.sum(unfinished & (env_task == index)))
         episodes = int(mine.sum()) + counts["unfinished"]
+        stalled = mine & (phase == PHASES.index("approach"))
         out[name] = {
             "episodes": episodes,
             "success_rate": counts["success"] / episodes if episodes else float("nan"),
             "phases": counts,
+            # Median [xy m, height m, yaw rad] to the stage cube where approaches stalled.
+            "approach_error_median": np.median(error[stalled], axis=0).round(4).tolist()
+            if stalled.any()
+            else None,
             "mean_steps_success": float(steps[mine & (phase == 0)].mean())
             if counts["success"]
             else float("nan"),

@@ -92,6 +92,8 @@ def merge_outcomes(a: dict, b: dict) -> dict:
             "episodes": episodes,
             "success_rate": phases["success"] / episodes if episodes else float("nan"),
             "phases": phases,
+            "approach_error_median": a[name].get("approach_error_median")
+            or b[name].get("approach_error_median"),
             "mean_steps_success": sum(m * n for m, n in wins) / sum(n for _, n in wins)
             if wins
             else float("nan"),

@@ -1,0 +1,184 @@
+"""Training code paths on CPU with the tiny model: multi-task reset, DAgger collection, dataset, BC step."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from depthcache_jax import models, sim, training
+from depthcache_jax.sim.experts import expert_chunk
+
+NAMES = ("pick_place", "sort", "perturb")
+CALLS = 3
+
+
+@pytest.fixture(scope="module")
+def model():
+    config = models.get_config("tiny")
+    return config.replace(cameras=config.cameras[:2])
+
+
+@pytest.fixture(scope="module")
+def bank(model):
+    return training.make_task_bank(
+        NAMES, resolution=model.vision.image_size, max_token_len=model.max_token_len, max_steps=10
+    )
+
+
+@pytest.fixture(scope="module")
+def params(model):
+    return models.init_params(model, jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def collected(bank, model, params):
+    """One compile of the collector; an expert round (beta 1, no noise) and a policy round."""
+    collector = training.make_collector(bank, model, execute=5, num_calls=CALLS)
+    ids = jnp.asarray([0, 1, 2, 0], jnp.int32)
+    keys = jax.random.split(jax.random.key(3), 4)
+    expert_round = collector(params, ids, keys, jnp.float32(1.0), jnp.float32(0.0))
+    policy_round = collector(params, ids, keys, jnp.float32(0.0), jnp.float32(0.0))
+    return collector, ids, keys, expert_round, policy_round
+
+
+def test_reset_task_equals_each_tasks_own_reset(bank):
+    key = jax.random.key(11)
+    for index, task in enumerate(bank.tasks):
+        mine = jax.jit(training.reset_task, static_argnums=0)(bank, jnp.int32(index), key)
+        theirs = jax.jit(task.reset)(key)
+        for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(theirs), strict=True):
+            if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+                a, b = jax.random.key_data(a), jax.random.key_data(b)
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_task_bank_text_is_each_instruction(bank, model):
+    tokenizer = models.BuiltinTokenizer()
+    table = bank.arrays()
+    for index, task in enumerate(bank.tasks):
+        tokens, mask = tokenizer.encode(task.instruction, max_len=model.max_token_len)
+        np.testing.assert_array_equal(table["text_tokens"][index], tokens)
+        np.testing.assert_array_equal(table["text_mask"][index], mask)
+    assert [bool(x) for x in table["perturb"]] == [n == "perturb" for n in NAMES]
+
+
+def test_expert_round_labels_are_the_expert_chunk_of_the_recorded_state(bank, collected, model):
+    """The first call of every env records the reset's observation and the expert's chunk there."""
+    _, ids, keys, (samples, _), _ = collected
+    first = jax.jit(
+        lambda i, k: (lambda env: (bank.template.observe(env).rgb, expert_chunk(env, k, 10)))(
+            training.reset_task(bank, i, jax.random.fold_in(k, 0))
+        )
+    )
+    for env in range(len(ids)):
+        rgb, label = first(ids[env], keys[env])
+        np.testing.assert_allclose(samples.chunk[0, env], label, atol=1e-6)
+        for camera in range(2):
+            np.testing.assert_array_equal(samples.rgb[camera][0, env], rgb[camera])
+    np.testing.assert_array_equal(samples.task, np.broadcast_to(ids, (CALLS, len(ids))))
+
+
+def test_policy_round_executes_the_policy_but_records_expert_labels(collected):
+    _, _, _, (expert_samples, _), (policy_samples, _) = collected
+    # Same seeds, same first observation; the first label agrees; after one executed chunk the
+    # states differ because the random-weights policy drove them (call 2 is a fresh episode).
+    np.testing.assert_allclose(policy_samples.chunk[0], expert_samples.chunk[0], atol=1e-6)
+    assert not np.array_equal(policy_samples.rgb[1][1], expert_samples.rgb[1][1])
+
+
+def test_collector_compiles_once_for_every_round(collected, params):
+    collector, ids, keys, _, _ = collected
+    before = collector._cache_size()
+    collector(params, ids, keys, jnp.float32(0.3), jnp.float32(0.2))
+    assert collector._cache_size() == before == 1
+
+
+def test_failure_phase_codes(bank):
+    task = bank.template
+    env = jax.jit(training.reset_task, static_argnums=0)(bank, jnp.int32(0), jax.random.key(0))
+    assert int(training.failure_phase(task.scene, env, jnp.asarray(False))) == 1  # approach
+    pushed = env.replace(pushed=jnp.asarray(True))
+    assert int(training.failure_phase(task.scene, pushed, jnp.asarray(True))) == 6
+    assert int(training.failure_phase(task.scene, pushed, jnp.asarray(False))) == 1
+    # stage_error: hand (home pose) to the red cube, by hand.
+    cube = np.asarray(sim.tasks.cube_positions(task.scene, env.data))[0]
+    ee = np.asarray(env.data.qpos[0:3])
+    error = np.asarray(training.stage_error(task.scene, env))
+    np.testing.assert_allclose(
+        error[:2], [np.linalg.norm(ee[:2] - cube[:2]), ee[2] - cube[2]], 1e-5
+    )
+    assert 0.0 <= error[2] <= np.pi / 4
+
+
+def test_summarize_counts_first_episodes_only():
+    # 2 envs x 4 calls: env 0 succeeds at call 1 then times out its 2nd episode at call 3; env 1
+    # never ends its first episode.
+    stats = training.EpisodeStats(
+        done=np.array([[0, 0], [1, 0], [0, 0], [1, 0]], bool),
+        phase=np.array([[1, 1], [0, 1], [1, 1], [4, 1]], np.int32),
+        task=np.array([[0, 1]] * 4, np.int32),
+        steps=np.array([[5, 5], [10, 10], [15, 15], [20, 20]], np.int32),
+        episode=np.array([[0, 0], [0, 0], [1, 0], [1, 0]], np.int32),
+        error=np.zeros((4, 2, 3), np.float32),
+    )
+    out = training.summarize(stats, ("a", "b"))
+    assert out["a"]["episodes"] == 1 and out["a"]["success_rate"] == 1.0
+    assert out["a"]["phases"]["transport"] == 0  # the cut-off second episode is not counted
+    assert out["a"]["mean_steps_success"] == 10.0
+    assert out["b"]["episodes"] == 1 and out["b"]["phases"]["unfinished"] == 1
+    assert out["b"]["success_rate"] == 0.0
+
+
+def test_dataset_append_keeps_rows_and_refuses_overflow(collected):
+    _, _, _, (samples, _), _ = collected
+    flat = training.flatten(samples)
+    rows = flat.chunk.shape[0]
+    data = training.empty_dataset(flat, 2 * rows)
+    data = training.append(data, flat)
+    data = training.append(data, jax.tree.map(lambda x: x[::-1], flat))
+    assert int(data.size) == 2 * rows
+    np.testing.assert_array_equal(data.samples.chunk[:rows], flat.chunk)
+    np.testing.assert_array_equal(data.samples.chunk[rows:], flat.chunk[::-1])
+    with pytest.raises(ValueError, match="exceed the dataset capacity"):
+        training.append(training.empty_dataset(flat, rows - 1), flat)
+
+
+def test_train_step_lowers_the_loss_on_a_fixed_dataset(collected, model, params, bank):
+    _, _, _, (samples, _), _ = collected
+    flat = training.flatten(samples)
+    data = training.append(training.empty_dataset(flat, flat.chunk.shape[0]), flat)
+    optimizer = training.make_optimizer(3e-3, 40)
+    state = training.init_train_state(params, optimizer)
+    table = bank.arrays()
+    text = (table["text_tokens"], table["text_mask"])
+    key = jax.random.key(0)
+    # The same key each step: the same batch, noise and time, so the loss must go down.
+    first = None
+    for _ in range(30):
+        state, loss = training.train_step(
+            model, optimizer, state, data, text, key, batch=4, shift=1
+        )
+        first = float(loss) if first is None else first
+    assert float(loss) < 0.5 * first
+    assert int(state.step) == 30
+    assert training.train_step._cache_size() == 1
+    # The EMA moved towards the params but is not them.
+    leaf = lambda tree: np.asarray(jax.tree.leaves(tree)[0])
+    assert not np.array_equal(leaf(state.ema), leaf(state.params))
+
+
+def test_augment_shifts_within_bounds():
+    image = jnp.arange(2 * 6 * 6 * 3, dtype=jnp.uint8).reshape(2, 6, 6, 3)
+    assert training.augment(image, jax.random.key(0), 0) is image
+    shifted = training.augment(image, jax.random.key(1), 1)
+    assert shifted.shape == image.shape and shifted.dtype == image.dtype
+    padded = np.pad(np.asarray(image), ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
+    for b in range(2):
+        windows = [padded[b, i : i + 6, j : j + 6] for i in range(3) for j in range(3)]
+        assert any(np.array_equal(shifted[b], w) for w in windows)
+
+
+def test_make_task_bank_rejects_unknown_tasks(model):
+    with pytest.raises(ValueError, match="unknown task"):
+        training.make_task_bank(("pick_place", "fly"), resolution=32, max_token_len=48)
+    assert sim.TASK_NAMES  # the message lists them
