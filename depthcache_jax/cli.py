@@ -539,6 +539,11 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m depthcache_jax``; returns the process exit code."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["serve"]:  # `depthcache-jax serve ...`: the openpi policy server
+        from depthcache_jax.serve.cli import main as serve_main
+
+        return serve_main(argv[1:])
     args = build_parser().parse_args(argv)
     # MJX arms on XLA:CPU (see `xla_flags`); XLA reads the flags at the first computation.
     xla_flags.configure()

@@ -1,0 +1,128 @@
+"""``depthcache-jax serve`` / ``python -m depthcache_jax.serve``: one command, an openpi server.
+
+Example:
+  depthcache-jax serve --config pi05_libero --checkpoint ~/.cache/openpi/openpi-assets/checkpoints/pi05_libero
+  depthcache-jax serve --config tiny --port 0            # random weights, CPU, a free port
+  depthcache-jax serve --config policy_small --checkpoint checkpoints/policy_small_pick_place \\
+      --norm-stats none --compressor tome_uniform --set retention=0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags of ``depthcache-jax serve``."""
+    from depthcache_jax.serve import specs
+
+    parser = argparse.ArgumentParser(
+        prog="depthcache-jax serve",
+        description="Serve an openpi pi0.5 checkpoint with a token compressor (default DepthCache) "
+        "to openpi clients (openpi-client's WebsocketClientPolicy), over openpi's websocket "
+        "protocol.",
+    )
+    parser.add_argument(
+        "--config",
+        default="pi05_libero",
+        choices=specs.names(),
+        help="model, observation layout and robot action dims (default pi05_libero)",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        help="openpi checkpoint dir (params/ and assets/<id>/norm_stats.json); "
+        "without it the model has random weights",
+    )
+    parser.add_argument("--asset-id", default=None, help="assets/<id> holding the norm stats")
+    parser.add_argument(
+        "--norm-stats",
+        default=None,
+        help="norm_stats.json to use instead of the checkpoint's, or 'none' (no normalisation)",
+    )
+    parser.add_argument(
+        "--tokenizer", default=None, help="PaliGemma SentencePiece model (pi05 configs)"
+    )
+    parser.add_argument(
+        "--compressor", default="depthcache", help="registry name (compressors.names())"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a compressor config field (Python literal), e.g. --set warmup_frames=3",
+    )
+    parser.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
+    parser.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 = any)")
+    parser.add_argument(
+        "--api-key", default=None, help="require the header 'Authorization: Api-Key <key>'"
+    )
+    parser.add_argument("--default-prompt", default=None, help="prompt of observations without one")
+    parser.add_argument("--seed", type=int, default=0, help="noise seed (and random weights)")
+    parser.add_argument(
+        "--warmup",
+        default="all",
+        choices=("all", "first", "none"),
+        help="compile before serving: every bucket (default), the first call only, or nothing",
+    )
+    parser.add_argument(
+        "--buckets",
+        default=None,
+        help="comma-separated image-token capacities (default: 1/2, 5/8, 3/4, 7/8 and all of N)",
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (serves until interrupted)."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    from depthcache_jax import compressors
+    from depthcache_jax.cli import parse_overrides
+    from depthcache_jax.serve import PolicyServer, ServedPolicy, get_spec
+    from depthcache_jax.serve.policy import summary_line
+
+    if args.compressor not in compressors.names():
+        raise SystemExit(f"--compressor: unknown {args.compressor!r}; known {compressors.names()}")
+    buckets = None
+    if args.buckets:
+        try:
+            buckets = [int(b) for b in args.buckets.split(",") if b.strip()]
+        except ValueError as error:
+            raise SystemExit(f"--buckets: expected comma-separated ints ({error})") from error
+    try:
+        policy = ServedPolicy.from_checkpoint(
+            get_spec(args.config),
+            args.checkpoint,
+            compressor=args.compressor,
+            overrides=parse_overrides(args.set),
+            asset_id=args.asset_id,
+            norm_stats=args.norm_stats,
+            tokenizer=args.tokenizer,
+            seed=args.seed,
+            buckets=buckets,
+            default_prompt=args.default_prompt,
+        )
+    except (FileNotFoundError, ValueError, TypeError, KeyError) as error:
+        raise SystemExit(f"depthcache-jax serve: {error}") from error
+    print(f"policy: {summary_line(policy)}", flush=True)
+    if args.checkpoint is None:
+        print("WARNING: no --checkpoint: serving RANDOM WEIGHTS", flush=True)
+    warm = policy.warmup(args.warmup)
+    print(f"warmup ({args.warmup}): {warm['seconds']:.1f} s, buckets {warm['buckets']}", flush=True)
+    server = PolicyServer(policy, args.host, args.port, args.api_key)
+    server.start()
+    print(f"serving on ws://{args.host}:{server.port}", flush=True)
+    try:
+        server._thread.join()
+    except KeyboardInterrupt:
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

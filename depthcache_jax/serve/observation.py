@@ -1,0 +1,401 @@
+"""openpi observations → model inputs, on the host, with errors that name the key.
+
+Two layouts are read (`specs.Layout`):
+
+* flat, as openpi's ``LiberoInputs`` / ``DroidInputs`` read them: ``observation/image``,
+  ``observation/wrist_image``, ``observation/state`` (LIBERO) or
+  ``observation/exterior_image_1_left``, ``observation/wrist_image_left``,
+  ``observation/joint_position`` + ``observation/gripper_position`` (DROID); plus ``prompt``;
+* generic, openpi's model-level dict: ``image`` (a dict keyed by model camera), optional
+  ``image_mask``, ``state``, ``prompt``.
+
+Depth for DepthCache is one more key: ``observation/depth`` (flat) or ``depth`` (generic; an array,
+or a dict holding the primary camera), the primary camera's z-depth in metres, 0 or NaN = hole, at
+any resolution with the image's aspect ratio. Optional in every layout: ``reset`` (true starts a
+new episode before this observation) and ``carrying`` (the gripper holds an object: DepthCache
+does not re-initialise meanwhile; default false).
+
+Preprocessing is openpi's serving path: images are ``(H, W, 3)`` (or ``(3, H, W)``) uint8, or float
+in [0, 1] (→ ``uint8(255·x)``, as ``LiberoInputs`` does); each is resized with padding to the
+model's square size with PIL's bilinear filter and zero padding (``openpi_client.image_tools.
+resize_with_pad``, which openpi's ``ResizeImages`` applies), so the model's own resize is a no-op.
+Depth goes through the same geometry (nearest neighbour, padding = hole) so every depth pixel lands
+on the patch its colour pixel does. The state is quantile-normalised with the checkpoint's norm
+stats (openpi's ``Normalize(use_quantiles=True)``).
+
+Keys that no layout reads are not dropped silently: `parse_observation` returns them and the reply
+lists them under ``compression.ignored_keys``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import numpy as np
+from PIL import Image
+
+from depthcache_jax.models.normalize import NormStats, normalize
+from depthcache_jax.serve.specs import COMMON_KEYS, GENERIC_KEYS, LAYOUTS, PolicySpec
+
+
+class ObservationError(ValueError):
+    """An observation the policy cannot use; the message names the key, what was expected and got."""
+
+
+@dataclasses.dataclass
+class Request:
+    """One parsed observation (host arrays at the model's size).
+
+    Attributes:
+      images: model camera → ``[S, S, 3]`` uint8, in model camera order.
+      depth: ``[S, S]`` float32 metres of the primary camera (holes as 0 or NaN), or None.
+      state: ``[D]`` float32, quantile-normalised when the checkpoint has norm stats.
+      prompt: the task text.
+      reset: start a new episode before this observation.
+      carrying: the gripper holds an object.
+      layout: ``"libero"``, ``"droid"`` or ``"generic"``.
+      ignored: keys of the observation no part of the policy read.
+    """
+
+    images: dict[str, np.ndarray]
+    depth: np.ndarray | None
+    state: np.ndarray
+    prompt: str
+    reset: bool
+    carrying: bool
+    layout: str
+    ignored: list[str]
+
+
+def _describe(value) -> str:
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape} and dtype {value.dtype}"
+    return f"a {type(value).__name__}"
+
+
+def pad_box(height: int, width: int, size: int) -> tuple[int, int, int, int]:
+    """``(resized_height, resized_width, top, left)`` of resize-with-pad to ``size × size``.
+
+    openpi's rule (``image_tools.resize_with_pad``): scale by ``max(w/size, h/size)``, truncate the
+    new sides to ints, centre with ``int((size − side) / 2)`` on each axis.
+    """
+    ratio = max(width / size, height / size)
+    new_height, new_width = int(height / ratio), int(width / ratio)
+    return new_height, new_width, int((size - new_height) / 2), int((size - new_width) / 2)
+
+
+def resize_with_pad(image: np.ndarray, size: int) -> np.ndarray:
+    """``[H, W, 3]`` uint8 → ``[size, size, 3]`` uint8: PIL bilinear into the centred box, zeros
+    around it (openpi-client's ``image_tools.resize_with_pad``); unchanged when already square at
+    ``size``."""
+    height, width = image.shape[:2]
+    if (height, width) == (size, size):
+        return image
+    new_height, new_width, top, left = pad_box(height, width, size)
+    resized = Image.fromarray(image).resize((new_width, new_height), resample=Image.BILINEAR)
+    out = np.zeros((size, size, 3), np.uint8)
+    out[top : top + new_height, left : left + new_width] = np.asarray(resized)
+    return out
+
+
+def resize_depth_with_pad(depth: np.ndarray, box: tuple[int, int, int, int], size: int):
+    """``[h, w]`` metres → ``[size, size]``: nearest neighbour into ``box`` (the colour image's
+    `pad_box`), 0 (a hole) around it. Nearest, because interpolating across a hole or an object
+    border would invent depths that no surface has."""
+    new_height, new_width, top, left = box
+    height, width = depth.shape
+    rows = np.minimum(((np.arange(new_height) + 0.5) * height / new_height).astype(int), height - 1)
+    cols = np.minimum(((np.arange(new_width) + 0.5) * width / new_width).astype(int), width - 1)
+    out = np.zeros((size, size), np.float32)
+    out[top : top + new_height, left : left + new_width] = depth[rows[:, None], cols[None, :]]
+    return out
+
+
+def to_uint8_image(key: str, value) -> np.ndarray:
+    """An observation image → ``[H, W, 3]`` uint8 (openpi's ``_parse_image`` rules, checked)."""
+    if not isinstance(value, np.ndarray):
+        raise ObservationError(
+            f"{key}: expected an image array (H, W, 3) uint8 or float in [0, 1], got "
+            f"{_describe(value)}"
+        )
+    image = value
+    if image.ndim == 3 and image.shape[0] == 3 and image.shape[-1] != 3:
+        image = np.transpose(image, (1, 2, 0))  # (3, H, W), as LeRobot stores it
+    if image.ndim != 3 or image.shape[-1] != 3 or min(image.shape[:2]) < 1:
+        raise ObservationError(
+            f"{key}: expected an image of shape (H, W, 3) or (3, H, W), got shape {value.shape}"
+        )
+    if image.dtype == np.uint8:
+        return np.ascontiguousarray(image)
+    if np.issubdtype(image.dtype, np.floating):
+        if not np.all(np.isfinite(image)):
+            raise ObservationError(f"{key}: float image has NaN or inf values")
+        low, high = float(image.min()), float(image.max())
+        if low < -1e-3 or high > 1.0 + 1e-3:
+            raise ObservationError(
+                f"{key}: float images must lie in [0, 1] (openpi converts them with uint8(255·x)), "
+                f"got values in [{low:.4g}, {high:.4g}]"
+            )
+        return (255 * np.clip(image, 0.0, 1.0)).astype(np.uint8)
+    if np.issubdtype(image.dtype, np.integer) and image.size:
+        low, high = int(image.min()), int(image.max())
+        if low < 0 or high > 255:
+            raise ObservationError(
+                f"{key}: integer images must lie in [0, 255], got values in [{low}, {high}]"
+            )
+        return image.astype(np.uint8)
+    raise ObservationError(
+        f"{key}: expected dtype uint8 or float in [0, 1], got dtype {image.dtype}"
+    )
+
+
+def to_depth(key: str, value) -> np.ndarray:
+    """An observation depth map → ``[H, W]`` float32 metres (holes kept as they are)."""
+    if not isinstance(value, np.ndarray):
+        raise ObservationError(
+            f"{key}: expected a depth map array (H, W) float metres, got {_describe(value)}"
+        )
+    depth = value[..., 0] if value.ndim == 3 and value.shape[-1] == 1 else value
+    if depth.ndim != 2 or min(depth.shape) < 1:
+        raise ObservationError(
+            f"{key}: expected a depth map of shape (H, W) or (H, W, 1), got shape {value.shape}"
+        )
+    if not np.issubdtype(depth.dtype, np.floating):
+        hint = " (millimetres? send metres: depth / 1000)" if depth.dtype == np.uint16 else ""
+        raise ObservationError(
+            f"{key}: expected float depth in metres, got dtype {depth.dtype}{hint}"
+        )
+    return depth.astype(np.float32)
+
+
+def to_vector(key: str, value) -> np.ndarray:
+    """A state entry → ``[D]`` float32 (a scalar becomes ``[1]``), finite."""
+    array = np.asarray(value) if isinstance(value, np.ndarray | np.generic | int | float) else None
+    if array is None and isinstance(value, list | tuple):
+        try:
+            array = np.asarray(value, np.float64)
+        except (TypeError, ValueError):
+            array = None
+    if array is None or not (
+        np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)
+    ):
+        raise ObservationError(f"{key}: expected a numeric vector, got {_describe(value)}")
+    array = np.atleast_1d(array)
+    if array.ndim != 1:
+        raise ObservationError(f"{key}: expected a vector of shape (D,), got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ObservationError(f"{key}: state has NaN or inf values")
+    return array.astype(np.float32)
+
+
+def to_prompt(key: str, value) -> str:
+    """``str``, utf-8 ``bytes`` or a 0-d string array → ``str``."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, bytes):
+        try:
+            value = value.decode("utf-8")
+        except UnicodeDecodeError as error:
+            raise ObservationError(f"{key}: bytes are not valid utf-8 ({error})") from error
+    if not isinstance(value, str):
+        raise ObservationError(f"{key}: expected a string, got {_describe(value)}")
+    return value
+
+
+def to_flag(key: str, value) -> bool:
+    """A bool, 0/1 or 0-d array of them → ``bool``."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, bool | np.bool_) or (isinstance(value, int) and value in (0, 1)):
+        return bool(value)
+    raise ObservationError(f"{key}: expected a bool, got {_describe(value)} ({value!r})")
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservationSpec:
+    """What `parse_observation` checks against.
+
+    Attributes:
+      policy: the served `PolicySpec` (layout, cameras, image size).
+      state_stats: norm stats of the state, or None (state passed through, only checked).
+      needs_depth: the compressor reads the primary camera's depth (DepthCache).
+      compressor: its name, for the missing-depth error.
+      default_prompt: used when an observation has no ``prompt`` (openpi's
+        ``InjectDefaultPrompt``); None makes ``prompt`` required.
+    """
+
+    policy: PolicySpec
+    state_stats: NormStats | None
+    needs_depth: bool
+    compressor: str
+    default_prompt: str | None = None
+
+    @property
+    def image_size(self) -> int:
+        return self.policy.model.vision.image_size
+
+
+def _generic_entries(obs: Mapping) -> tuple[dict, dict, list[str]]:
+    """``(images, depth entries, keys read)`` of the generic layout."""
+    images = obs["image"]
+    if not isinstance(images, Mapping) or not images:
+        raise ObservationError(
+            f"image: expected a dict camera → image array, got {_describe(images)}"
+        )
+    depth = obs.get("depth")
+    return dict(images), depth, ["image", "image_mask", "state", "depth"]
+
+
+def _check_generic_cameras(spec: ObservationSpec, images: dict, obs: Mapping) -> None:
+    cameras = spec.policy.model.cameras
+    masks = obs.get("image_mask", {})
+    if not isinstance(masks, Mapping):
+        raise ObservationError(f"image_mask: expected a dict camera → bool, got {_describe(masks)}")
+    for camera in cameras:
+        if camera not in images:
+            raise ObservationError(
+                f"image/{camera}: missing; this server serves cameras {list(cameras)}, the "
+                f"observation has {sorted(images)}"
+            )
+        if camera in masks and not to_flag(f"image_mask/{camera}", masks[camera]):
+            raise ObservationError(
+                f"image_mask/{camera}: is False, but the served model needs every one of its "
+                f"cameras {list(cameras)}"
+            )
+    for camera in sorted(set(images) - set(cameras)):
+        masked = camera in masks and not to_flag(f"image_mask/{camera}", masks[camera])
+        if not masked:
+            raise ObservationError(
+                f"image/{camera}: this server serves cameras {list(cameras)}; another camera would "
+                f"be dropped: omit it or send it with image_mask/{camera} = False (openpi's padding "
+                "camera)"
+            )
+    unknown = sorted(set(masks) - set(images))
+    if unknown:
+        raise ObservationError(f"image_mask: cameras {unknown} have no image")
+
+
+def parse_observation(obs, spec: ObservationSpec) -> Request:
+    """Validates and preprocesses one observation (see the module docstring for the layouts).
+
+    Raises:
+      ObservationError: naming the key, what was expected and what came.
+    """
+    if not isinstance(obs, Mapping):
+        raise ObservationError(f"observation: expected a dict, got {_describe(obs)}")
+    bad_keys = [key for key in obs if not isinstance(key, str)]
+    if bad_keys:
+        raise ObservationError(f"observation: keys must be strings, got {bad_keys[:3]}")
+    policy = spec.policy
+    layout = policy.layout
+    size = spec.image_size
+    if "image" in obs:
+        layout_name = "generic"
+        raw_images, depth_value, read = _generic_entries(obs)
+        _check_generic_cameras(spec, raw_images, obs)
+        images_by_camera = {
+            camera: (f"image/{camera}", raw_images[camera]) for camera in policy.model.cameras
+        }
+        depth_key = "depth"
+        if isinstance(depth_value, Mapping):
+            extra = sorted(set(depth_value) - {policy.primary_camera})
+            if extra:
+                raise ObservationError(
+                    f"depth: only the primary camera {policy.primary_camera!r} takes depth, got "
+                    f"cameras {extra}"
+                )
+            depth_key = f"depth/{policy.primary_camera}"
+            depth_value = depth_value.get(policy.primary_camera)
+        state_keys = ("state",)
+    else:
+        layout_name = layout.name
+        missing = [key for key, _ in layout.images if key not in obs]
+        missing += [key for key in layout.state if key not in obs]
+        if missing:
+            other = [
+                name
+                for name, candidate in LAYOUTS.items()
+                if name != layout.name and all(key in obs for key, _ in candidate.images)
+            ]
+            hint = (
+                f"; the observation looks like the {other[0].upper()} layout: start the server "
+                "with the matching --config"
+                if other
+                else ""
+            )
+            raise ObservationError(
+                f"{missing[0]}: missing; config {policy.name!r} reads the {layout.name.upper()} "
+                f"layout {[k for k, _ in layout.images] + list(layout.state)} + prompt, or the "
+                f"generic one (image: {{camera: array}}, state, prompt); got keys "
+                f"{sorted(obs)}{hint}"
+            )
+        images_by_camera = {camera: (key, obs[key]) for key, camera in layout.images}
+        depth_key = layout.depth
+        depth_value = obs.get(depth_key)
+        state_keys = layout.state
+        read = [key for key, _ in layout.images] + list(layout.state) + [depth_key]
+
+    images = {}
+    boxes = {}
+    for camera, (key, value) in images_by_camera.items():
+        image = to_uint8_image(key, value)
+        boxes[camera] = (key, image.shape[:2], pad_box(*image.shape[:2], size))
+        images[camera] = resize_with_pad(image, size)
+
+    depth = None
+    ignored = []
+    if depth_value is not None and spec.needs_depth:
+        raw = to_depth(depth_key, depth_value)
+        image_key, image_shape, box = boxes[policy.primary_camera]
+        depth_box = pad_box(*raw.shape, size)
+        if any(abs(a - b) > 1 for a, b in zip(depth_box, box)):
+            raise ObservationError(
+                f"{depth_key}: shape {raw.shape} has another aspect ratio than {image_key} "
+                f"{image_shape}; the depth map must be registered to the primary camera's image"
+            )
+        depth = resize_depth_with_pad(raw, box, size)
+    elif depth_value is not None:
+        ignored.append(depth_key)  # the compressor reads no depth
+    elif spec.needs_depth:
+        raise ObservationError(
+            f"{depth_key}: missing; compressor {spec.compressor!r} needs the primary camera's "
+            f"depth map ({policy.primary_camera}: z-depth in metres, 0 or NaN = hole, any "
+            f"resolution with the image's aspect ratio) under this key; got keys {sorted(obs)}"
+        )
+
+    missing_state = [key for key in state_keys if key not in obs]
+    if missing_state:
+        raise ObservationError(f"{missing_state[0]}: missing (the robot state)")
+    state = np.concatenate([to_vector(key, obs[key]) for key in state_keys])
+    state_name = "+".join(state_keys)
+    if spec.state_stats is not None:
+        dims = int(np.shape(spec.state_stats.q01)[-1])
+        if state.shape != (dims,):
+            raise ObservationError(
+                f"{state_name}: expected shape ({dims},) (the checkpoint's state norm stats), got "
+                f"{state.shape}"
+            )
+        state = np.asarray(normalize(state, spec.state_stats), np.float32)
+    elif state.shape[0] > policy.model.action_dim:
+        raise ObservationError(
+            f"{state_name}: expected at most {policy.model.action_dim} dims, got {state.shape}"
+        )
+
+    if "prompt" in obs:
+        prompt = to_prompt("prompt", obs["prompt"])
+    elif spec.default_prompt is not None:
+        prompt = spec.default_prompt
+    else:
+        raise ObservationError(
+            "prompt: missing (the task instruction); send it, or start the server with "
+            "--default-prompt"
+        )
+    reset = to_flag("reset", obs["reset"]) if "reset" in obs else False
+    carrying = to_flag("carrying", obs["carrying"]) if "carrying" in obs else False
+
+    known = set(read) | set(COMMON_KEYS)
+    if layout_name == "generic":
+        known |= set(GENERIC_KEYS)
+    ignored += sorted(key for key in obs if key not in known)
+    return Request(images, depth, state, prompt, reset, carrying, layout_name, ignored)

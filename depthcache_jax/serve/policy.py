@@ -1,0 +1,603 @@
+"""The served policy: an openpi observation in, an action chunk out, a compressor in between.
+
+Per model call (one ``infer``), for one robot's `Session`:
+
+1. `observation.parse_observation` on the host: layout, checks, resize-with-pad to the model's
+   size, depth registered to the primary camera, quantile-normalised state, prompt tokens;
+2. `models.encode_images` (SigLIP + projector) on the served cameras;
+3. the compressor's ``step`` on a `Frame` of those tokens, the primary depth, the session's
+   previous attention and action chunk → `Reduced` and the next compressor state;
+4. the bucketed model call of `deploy` (`compact` into the smallest bucket that holds the valid
+   tokens, `models.sample_actions` on them; FastV prunes inside the model); the model's attention
+   is mapped back to the patch slots for the next frame;
+5. on the host: actions unnormalised with the checkpoint's norm stats (openpi's
+   ``Unnormalize(use_quantiles=True)``) and cut to the robot's dims.
+
+Each jitted piece compiles once per static shape: the encoder and the compressor once, the model
+once per bucket. `ServedPolicy.warmup` compiles all of them before the first client connects, so no
+call compiles (``TRACES`` and `deploy.BACKEND_COMPILES` prove it in the tests).
+
+The sampling noise of call ``c`` of episode ``e`` is ``normal(fold_in(fold_in(key(seed), e), c))``:
+per connection and deterministic, so a robot's actions never depend on other connections.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import json
+import logging
+import os
+import pathlib
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from depthcache_jax import compressors, models
+from depthcache_jax.compact import compact, make_buckets, select_bucket
+from depthcache_jax.compressors import MODEL, Compressor
+from depthcache_jax.config import DepthCacheConfig
+from depthcache_jax.deploy import compact_sizes
+from depthcache_jax.models.normalize import NormStats, unnormalize
+from depthcache_jax.rollout import loop_views
+from depthcache_jax.serve.observation import (
+    ObservationError,
+    ObservationSpec,
+    parse_observation,
+)
+from depthcache_jax.serve.specs import PolicySpec
+from depthcache_jax.types import Frame, Reduced
+
+logger = logging.getLogger(__name__)
+
+#: Traces per jitted piece of the served path (``"act/<bucket>"`` per bucket).
+TRACES: collections.Counter[str] = collections.Counter()
+
+
+@dataclasses.dataclass
+class Session:
+    """One connection's robot (host-side bookkeeping around device-side state).
+
+    Attributes:
+      compressor: the compressor's state (device arrays).
+      attention: ``[N]`` the previous call's text→image attention per patch slot (device).
+      chunk: ``[H, A_robot]`` float32 the previous call's actions in robot units (host; zeros at
+        an episode start), what DepthCache's wrist machine reads.
+      episode: episodes started on this connection minus one (a ``reset`` increments it).
+      call: model calls in the current episode.
+      calls: model calls on this connection.
+    """
+
+    compressor: Any
+    attention: jax.Array
+    chunk: np.ndarray
+    episode: int = 0
+    call: int = 0
+    calls: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class _ActSpec:
+    """Static arguments of the model call (hashable)."""
+
+    model: models.ModelConfig
+    num_tokens: int
+    capacity: int
+    prune: models.FastVPrune | None
+    positions: str
+    proportional_attention: bool
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _fresh(compressor: Compressor, key: jax.Array):
+    """A new episode's compressor state and zero attention (jitted: placed like later states)."""
+    TRACES["fresh"] += 1
+    state = compressor.init(key) if compressor.randomized else compressor.init()
+    return state, jnp.zeros((sum(v.num_patches for v in compressor.views),), jnp.float32)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _compress(compressor: Compressor, state, tokens, depth, attention, chunk, carrying):
+    TRACES["compress"] += 1
+    frame = Frame(
+        tokens=tuple(t[0].astype(jnp.float32) for t in tokens),
+        depth=depth,
+        attention=attention,
+        actions=chunk,
+        carrying=carrying,
+    )
+    return compressor.step(state, frame)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _act(spec: _ActSpec, params, reduced: Reduced, text_tokens, text_mask, seed, episode, call):
+    TRACES[f"act/{spec.capacity}"] += 1
+    tokens, mask, positions = compact(reduced, spec.capacity)
+    sizes = compact_sizes(reduced, spec.capacity)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), episode), call)
+    out = models.sample_actions(
+        spec.model,
+        params,
+        tokens[None].astype(jnp.float32),
+        mask[None],
+        positions[None] if spec.positions == "patch" else None,
+        text_tokens[None],
+        text_mask[None],
+        key,
+        image_sizes=sizes[None] if spec.proportional_attention else None,
+        prune=spec.prune,
+    )
+    actions, attention = out[0][0], out[1][0]
+    kept = out[2][0] & mask if spec.prune is not None else mask
+    num = spec.num_tokens
+    slots = jnp.where(mask, positions, num)
+    attention_slots = jnp.zeros((num + 1,), jnp.float32).at[slots].add(attention)[:num]
+    return actions, attention_slots, kept.sum().astype(jnp.int32)
+
+
+def _ms(start: float) -> float:
+    return (time.perf_counter() - start) * 1e3
+
+
+def make_compressor(
+    spec: PolicySpec, name: str = "depthcache", overrides: Mapping[str, Any] | None = None
+) -> Compressor:
+    """The registry compressor ``name`` on the served cameras' layout, with ``overrides``.
+
+    The primary view's depth is at the model's image size (depth is resized to it on the host);
+    DepthCache reads the robot's action layout (``spec.action_layout``).
+    """
+    views = loop_views(spec.model, spec.model.vision.image_size)
+    compressor = compressors.get(name, views=views)
+    if isinstance(compressor.config, DepthCacheConfig):
+        compressor = compressor.replace(actions=spec.action_layout)
+    return compressor.replace(**dict(overrides or {}))
+
+
+def needs_depth(compressor: Compressor) -> bool:
+    """Whether the compressor reads depth (DepthCache and its ablations); baselines do not."""
+    return isinstance(compressor.config, DepthCacheConfig)
+
+
+class ServedPolicy:
+    """A policy served to openpi clients: model + compressor + norm stats + tokenizer.
+
+    Args:
+      spec: the `PolicySpec` (model, observation layout, robot action dims).
+      params: the model params (`models.load_openpi_params` / `init_params`).
+      compressor: a `Compressor` on the served cameras' layout (`make_compressor`).
+      tokenizer: a `models.Tokenizer` (``max_len`` = the model's ``max_token_len``).
+      norm_stats: ``{"state": NormStats, "actions": NormStats}`` (openpi's norm_stats.json), or
+        None to pass state and actions through unnormalised (policies trained here).
+      buckets: the model's static image-token capacities; default `make_buckets(N)`.
+      seed: base of the per-connection noise keys.
+      default_prompt: prompt of observations without one (None: ``prompt`` is required).
+      positions: image position ids, ``"patch"`` (a merged token keeps its representative patch's
+        id) or ``"cumsum"`` (openpi's rule), as `rollout.LoopConfig.positions`.
+      proportional_attention: add log(size) to merged tokens' attention logits (ToMe).
+      source: what the params are (checkpoint path, or a random-weights note), for the metadata.
+    """
+
+    def __init__(
+        self,
+        spec: PolicySpec,
+        params,
+        compressor: Compressor,
+        tokenizer,
+        norm_stats: Mapping[str, NormStats] | None = None,
+        *,
+        buckets: Sequence[int] | None = None,
+        seed: int = 0,
+        default_prompt: str | None = None,
+        positions: str = "patch",
+        proportional_attention: bool = False,
+        source: str = "",
+    ):
+        if positions not in ("patch", "cumsum"):
+            raise ValueError(f"positions: 'patch' or 'cumsum', got {positions!r}")
+        views = loop_views(spec.model, spec.model.vision.image_size)
+        if tuple(compressor.views) != views:
+            raise ValueError(
+                f"compressor {compressor.name!r}: views {compressor.views} do not match the served "
+                f"layout {views}; build it with serve.make_compressor"
+            )
+        self.spec = spec
+        self.params = params
+        self.compressor = compressor
+        self.tokenizer = tokenizer
+        self.norm_stats = None if norm_stats is None else dict(norm_stats)
+        self.num_tokens = sum(v.num_patches for v in views)
+        self.buckets = tuple(sorted(make_buckets(self.num_tokens) if buckets is None else buckets))
+        if max(self.buckets) < self.num_tokens:
+            raise ValueError(
+                f"buckets: the largest {max(self.buckets)} is below N={self.num_tokens}; valid "
+                "tokens could not fit"
+            )
+        if compressor.kind == MODEL:
+            prune = compressor.model_prune(self.num_tokens)
+            if not 1 <= prune.layer < spec.model.depth:
+                raise ValueError(
+                    f"compressor {compressor.name!r}: prunes after layer {prune.layer}, the model "
+                    f"has {spec.model.depth} layers (--set prune_layer=K with 1 <= K < "
+                    f"{spec.model.depth})"
+                )
+        self.seed = int(seed)
+        self.positions = positions
+        self.proportional_attention = proportional_attention
+        self.source = source
+        self.first_call_tokens: int | None = None
+        state_stats = None
+        if self.norm_stats is not None:
+            missing = [k for k in ("state", "actions") if k not in self.norm_stats]
+            if missing:
+                raise ValueError(
+                    f"norm_stats: missing {missing} (openpi's norm_stats.json has both)"
+                )
+            state_stats = self.norm_stats["state"]
+            action_dims = int(np.shape(self.norm_stats["actions"].q01)[-1])
+            if action_dims < spec.action_dim:
+                raise ValueError(
+                    f"norm_stats['actions'] covers {action_dims} dims, config {spec.name!r} returns "
+                    f"{spec.action_dim}: the last dims would come back unnormalised"
+                )
+        self.observation_spec = ObservationSpec(
+            spec, state_stats, needs_depth(compressor), compressor.name, default_prompt
+        )
+
+    # ---- construction from an openpi checkpoint directory --------------------------------------
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        spec: PolicySpec,
+        checkpoint: str | os.PathLike | None,
+        *,
+        compressor: str = "depthcache",
+        overrides: Mapping[str, Any] | None = None,
+        asset_id: str | None = None,
+        norm_stats: str | os.PathLike | None = None,
+        tokenizer: str | os.PathLike | None = None,
+        **kwargs,
+    ) -> ServedPolicy:
+        """A policy from an openpi-layout checkpoint: ``<dir>/params`` and
+        ``<dir>/assets/<asset_id>/norm_stats.json``.
+
+        Args:
+          spec: the `PolicySpec`.
+          checkpoint: the checkpoint directory; None serves random weights (tests, latency).
+          compressor: a registry name; ``overrides`` are its config fields (``--set``).
+          asset_id: which ``assets/<asset_id>`` holds the norm stats; default the only one there
+            (openpi's rule when the config's id is absent).
+          norm_stats: a ``norm_stats.json`` (or its directory) to use instead, or ``"none"`` to
+            serve without normalisation (policies trained here on raw actions).
+          tokenizer: PaliGemma's SentencePiece model for the ``paligemma`` specs (default:
+            openpi's download cache, ``$OPENPI_DATA_HOME`` or ``~/.cache/openpi``,
+            ``big_vision/paligemma_tokenizer.model``).
+          **kwargs: `ServedPolicy` keywords (``seed``, ``buckets``, ``default_prompt``, ...).
+        """
+        if checkpoint is None:
+            params = models.init_params(spec.model, jax.random.key(kwargs.get("seed", 0)))
+            source = "RANDOM WEIGHTS (no --checkpoint): actions are meaningless"
+        else:
+            params = models.load_openpi_params(checkpoint, spec.model)
+            source = str(pathlib.Path(checkpoint).expanduser().resolve())
+        stats = resolve_norm_stats(checkpoint, asset_id, norm_stats)
+        return cls(
+            spec,
+            params,
+            make_compressor(spec, compressor, overrides),
+            make_tokenizer(spec, tokenizer),
+            stats,
+            source=source,
+            **kwargs,
+        )
+
+    # ---- sessions and calls ---------------------------------------------------------------------
+
+    def new_session(self) -> Session:
+        """A fresh robot: episode 0, nothing seen yet."""
+        return self._fresh_session(Session(None, None, None, episode=-1))
+
+    def _fresh_session(self, session: Session) -> Session:
+        episode = session.episode + 1
+        key = jax.random.fold_in(jax.random.key(self.seed ^ 0x5EED), episode)
+        state, attention = _fresh(self.compressor, key)
+        chunk = np.zeros((self.spec.model.action_horizon, self.spec.action_dim), np.float32)
+        return Session(state, attention, chunk, episode=episode, call=0, calls=session.calls)
+
+    def tokenize(self, prompt: str, state: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """``(tokens [L], mask [L])`` padded to the model's ``max_token_len`` (a too long prompt
+        is an error, not a silent truncation)."""
+        max_len = self.spec.model.max_token_len
+        tokens, _ = self.tokenizer.encode(prompt, state=state, max_len=None)
+        if len(tokens) > max_len:
+            raise ObservationError(
+                f"prompt: {len(tokens)} tokens (with the state, when the config writes it into the "
+                f"prompt) exceed the model's max_token_len {max_len}"
+            )
+        return self.tokenizer.encode(prompt, state=state, max_len=max_len)
+
+    def infer(self, session: Session, obs: Mapping) -> dict:
+        """One model call for ``session``'s robot; updates ``session`` in place on success.
+
+        Returns:
+          openpi's reply dict: ``actions [H, action_dim]`` float32, ``policy_timing`` (``infer_ms``:
+          encode + compress + model), and ``compression``: ``image_tokens`` (what the language
+          model ran on), ``image_tokens_full`` (N), ``rho`` (their ratio), ``bucket``,
+          ``compressor``, ``episode``, ``call``, per-stage ms, and ``ignored_keys`` when the
+          observation had keys nothing read.
+
+        Raises:
+          ObservationError: a bad observation (the session is left unchanged).
+        """
+        start = time.perf_counter()
+        request = parse_observation(obs, self.observation_spec)
+        prompt_state = request.state if self.spec.state_in_prompt else None
+        text_tokens, text_mask = self.tokenize(request.prompt, prompt_state)
+        current = self._fresh_session(session) if request.reset else session
+        prepared = time.perf_counter()
+
+        tokens = models.encode_images(self.spec.model, self.params, {
+            camera: image[None] for camera, image in request.images.items()
+        })  # fmt: skip
+        tokens = jax.block_until_ready(tokens)
+        encoded = time.perf_counter()
+        depth = tuple(
+            request.depth if view.depth_shape is not None else None
+            for view in self.compressor.views
+        )
+        if any(view.depth_shape is not None for view in self.compressor.views) and (
+            request.depth is None
+        ):
+            # Baselines read no depth but their frame check wants the primary view's map.
+            depth = tuple(
+                np.zeros(view.depth_shape, np.float32) if view.depth_shape is not None else None
+                for view in self.compressor.views
+            )
+        reduced, compressor_state = jax.block_until_ready(
+            _compress(
+                self.compressor,
+                current.compressor,
+                tokens,
+                depth,
+                current.attention,
+                current.chunk,
+                np.bool_(request.carrying),
+            )
+        )
+        compressed = time.perf_counter()
+        count = int(reduced.num_tokens)  # the one host sync the bucket choice needs
+        bucket = select_bucket(count, self.buckets)
+        actions, attention, used = jax.block_until_ready(
+            _act(
+                self._act_spec(bucket),
+                self.params,
+                reduced,
+                text_tokens,
+                text_mask,
+                np.uint32(self.seed),
+                np.int32(current.episode),
+                np.int32(current.call),
+            )
+        )
+        acted = time.perf_counter()
+
+        actions = np.asarray(actions, np.float32)
+        if self.norm_stats is not None:
+            actions = np.asarray(unnormalize(actions, self.norm_stats["actions"]), np.float32)
+        actions = np.ascontiguousarray(actions[:, : self.spec.action_dim])
+        used = int(used)
+        session.compressor = compressor_state
+        session.attention = attention
+        session.chunk = actions
+        session.episode = current.episode
+        session.call = current.call + 1
+        session.calls = current.calls + 1
+        infer_ms = (acted - prepared) * 1e3
+        compression = {
+            "compressor": self.compressor.name,
+            "image_tokens": used,
+            "image_tokens_full": self.num_tokens,
+            "rho": used / self.num_tokens,
+            "compressor_tokens": count,
+            "bucket": bucket,
+            "episode": current.episode,
+            "call": current.call,
+            "preprocess_ms": (prepared - start) * 1e3,
+            "encode_ms": (encoded - prepared) * 1e3,
+            "compress_ms": (compressed - encoded) * 1e3,
+            "model_ms": (acted - compressed) * 1e3,
+        }
+        if request.ignored:
+            compression["ignored_keys"] = request.ignored
+        return {
+            "actions": actions,
+            "policy_timing": {"infer_ms": infer_ms},
+            "compression": compression,
+        }
+
+    def _act_spec(self, capacity: int) -> _ActSpec:
+        prune = self.compressor.model_prune(capacity) if self.compressor.kind == MODEL else None
+        return _ActSpec(
+            self.spec.model,
+            self.num_tokens,
+            int(capacity),
+            prune,
+            self.positions,
+            self.proportional_attention,
+        )
+
+    # ---- warmup and metadata --------------------------------------------------------------------
+
+    def example_observation(self, height: int | None = None, width: int | None = None) -> dict:
+        """A valid observation of the spec's flat layout (grey images, a 1 m plane, zero state)."""
+        size = self.spec.model.vision.image_size
+        height, width = height or size, width or size
+        obs = {
+            key: np.full((height, width, 3), 128, np.uint8) for key, _ in self.spec.layout.images
+        }
+        stats = self.observation_spec.state_stats
+        dims = 8 if stats is None else int(np.shape(stats.q01)[-1])
+        keys = self.spec.layout.state
+        if len(keys) == 1:
+            obs[keys[0]] = np.zeros((dims,), np.float32)
+        else:  # DROID: joints, then the gripper's last dim
+            obs[keys[0]] = np.zeros((dims - 1,), np.float32)
+            obs[keys[1]] = np.zeros((1,), np.float32)
+        obs["prompt"] = "pick up the red cube"
+        if self.observation_spec.needs_depth:
+            obs[self.spec.layout.depth] = np.ones((height, width), np.float32)
+        return obs
+
+    def warmup(self, mode: str = "all") -> dict:
+        """Compiles the served path before clients connect.
+
+        ``"all"``: one call through every piece plus the model at every bucket (no client call
+        compiles); ``"first"``: one call (the buckets a client reaches later compile then);
+        ``"none"``: nothing. Returns ``{"seconds": ..., "buckets": [...]}``.
+        """
+        if mode not in ("all", "first", "none"):
+            raise ValueError(f"warmup: 'all', 'first' or 'none', got {mode!r}")
+        start = time.perf_counter()
+        compiled = []
+        if mode != "none":
+            # A fresh state, a state the compressor returned and a reset: their leaves may be
+            # placed differently (jit re-lowers for that without re-tracing), so run all three.
+            session = self.new_session()
+            for reset in (False, False, True):
+                reply = self.infer(session, {**self.example_observation(), "reset": reset})
+                compiled.append(reply["compression"]["bucket"])
+                if self.first_call_tokens is None:
+                    self.first_call_tokens = reply["compression"]["image_tokens"]
+        if mode == "all":
+            session = self.new_session()
+            observation = self.example_observation()
+            request = parse_observation(observation, self.observation_spec)
+            text = self.tokenize(request.prompt, None)
+            tokens = models.encode_images(self.spec.model, self.params, {
+                camera: image[None] for camera, image in request.images.items()
+            })  # fmt: skip
+            depth = tuple(
+                (
+                    request.depth
+                    if request.depth is not None
+                    else np.zeros(v.depth_shape, np.float32)
+                )
+                if v.depth_shape is not None
+                else None
+                for v in self.compressor.views
+            )
+            reduced, _ = _compress(
+                self.compressor, session.compressor, tokens, depth, session.attention,
+                session.chunk, np.bool_(False),
+            )  # fmt: skip
+            for bucket in self.buckets:
+                if bucket in compiled:
+                    continue
+                jax.block_until_ready(
+                    _act(
+                        self._act_spec(bucket), self.params, reduced, *text,
+                        np.uint32(self.seed), np.int32(0), np.int32(0),
+                    )
+                )  # fmt: skip
+                compiled.append(bucket)
+        return {"seconds": time.perf_counter() - start, "buckets": sorted(set(compiled))}
+
+    def metadata(self) -> dict:
+        """What the server sends on connect (openpi sends its policy metadata dict)."""
+        spec, model = self.spec, self.spec.model
+        layout = spec.layout
+        config = self.compressor.config
+        first = self.first_call_tokens
+        return {
+            "server": "depthcache_jax",
+            "config": spec.name,
+            "model": model.name,
+            "checkpoint": self.source,
+            "action_horizon": model.action_horizon,
+            "action_dim": spec.action_dim,
+            "image_size": model.vision.image_size,
+            "layout": layout.name,
+            "cameras": {key: camera for key, camera in layout.images},
+            "depth_key": layout.depth if self.observation_spec.needs_depth else None,
+            "norm_stats": self.norm_stats is not None,
+            "compression": {
+                "compressor": self.compressor.name,
+                "image_tokens": first,
+                "image_tokens_full": self.num_tokens,
+                "rho": None if first is None else first / self.num_tokens,
+                "retention_target": getattr(config, "retention", None),
+                "buckets": list(self.buckets),
+                "note": "image_tokens/rho: a new connection's first call; every reply reports its own",
+            },
+        }
+
+
+def _openpi_cache() -> pathlib.Path:
+    return pathlib.Path(os.environ.get("OPENPI_DATA_HOME", "~/.cache/openpi")).expanduser()
+
+
+def make_tokenizer(spec: PolicySpec, path: str | os.PathLike | None = None):
+    """The spec's tokenizer, padded to the model's ``max_token_len``."""
+    max_len = spec.model.max_token_len
+    if spec.tokenizer == "builtin":
+        if path is not None:
+            raise ValueError(f"config {spec.name!r} uses the built-in tokenizer; drop --tokenizer")
+        return models.BuiltinTokenizer(max_len)
+    path = pathlib.Path(path) if path else _openpi_cache() / "big_vision/paligemma_tokenizer.model"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"--tokenizer: PaliGemma's SentencePiece model not found at {path} (openpi downloads "
+            "gs://big_vision/paligemma_tokenizer.model there); pass its path"
+        )
+    return models.SentencePieceTokenizer(str(path), max_len)
+
+
+def resolve_norm_stats(
+    checkpoint: str | os.PathLike | None,
+    asset_id: str | None = None,
+    path: str | os.PathLike | None = None,
+) -> dict[str, NormStats] | None:
+    """The norm stats to serve with (see `ServedPolicy.from_checkpoint`); None for ``"none"`` or
+    a random-weights policy without an explicit file."""
+    if path is not None:
+        if str(path).lower() == "none":
+            return None
+        return models.load_norm_stats(path)
+    if checkpoint is None:
+        return None
+    assets = pathlib.Path(checkpoint).expanduser() / "assets"
+    if asset_id is None:
+        candidates = (
+            sorted(p.name for p in assets.iterdir() if p.is_dir()) if assets.is_dir() else []
+        )
+        if len(candidates) != 1:
+            found = f"found {candidates}" if candidates else "found none"
+            raise FileNotFoundError(
+                f"{assets}: need exactly one assets/<asset_id>/norm_stats.json ({found}); pass "
+                "--asset-id, --norm-stats PATH, or --norm-stats none for a policy trained on raw "
+                "actions"
+            )
+        asset_id = candidates[0]
+    file = assets / asset_id / "norm_stats.json"
+    if not file.is_file():
+        raise FileNotFoundError(f"{file}: no norm stats (pass --norm-stats PATH or none)")
+    return models.load_norm_stats(file)
+
+
+def summary_line(policy: ServedPolicy) -> str:
+    """One line for the server log: config, compressor, N, buckets, source."""
+    return json.dumps(
+        {
+            "config": policy.spec.name,
+            "compressor": policy.compressor.name,
+            "image_tokens_full": policy.num_tokens,
+            "buckets": list(policy.buckets),
+            "checkpoint": policy.source,
+        }
+    )

@@ -1,0 +1,180 @@
+"""openpi's websocket policy protocol, served from a `ServedPolicy`.
+
+The protocol, as openpi's ``WebsocketPolicyServer`` speaks it and ``openpi-client``'s
+``WebsocketClientPolicy`` expects it:
+
+* websockets without compression and without a message size limit; ``GET /healthz`` answers
+  ``200 OK`` (no handshake, no key needed);
+* on connect the server sends the packed metadata dict (`msgpack_numpy`);
+* then per message: a packed observation dict in, a packed action dict out, with
+  ``server_timing = {"infer_ms": ..., "prev_total_ms": ...}`` (the latter from the second reply
+  on: the previous round trip including its send) added to the policy's reply;
+* on a failure the server sends the traceback as a *text* frame (the client raises it as
+  ``RuntimeError("Error in inference server: ...")``) and closes the connection with code 1011
+  (internal error). Other connections and the server carry on.
+
+Added here: when started with an API key, the handshake needs the header
+``Authorization: Api-Key <key>`` (what ``WebsocketClientPolicy(api_key=...)`` sends); otherwise
+it is refused with HTTP 401. Each connection is one robot with its own `Session`; model calls of
+all connections run one at a time on one worker thread (serialised, never mixed), so the event
+loop stays free for handshakes, health checks and I/O meanwhile.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import hmac
+import http
+import logging
+import threading
+import time
+import traceback
+
+import websockets
+import websockets.asyncio.server as ws_server
+import websockets.frames
+
+from depthcache_jax.serve import msgpack_numpy
+from depthcache_jax.serve.observation import ObservationError
+from depthcache_jax.serve.policy import ServedPolicy
+
+logger = logging.getLogger(__name__)
+
+CLOSE_REASON = "Internal server error. Traceback included in previous frame."
+
+
+def decode_observation(message) -> dict:
+    """A received frame → observation dict (`ObservationError` for text frames and non-dicts)."""
+    if isinstance(message, str):
+        raise ObservationError(
+            "observation: expected a binary msgpack frame (openpi-client's msgpack_numpy), got a "
+            "text frame"
+        )
+    try:
+        obs = msgpack_numpy.unpackb(message)
+    except Exception as error:  # msgpack raises several types for malformed input
+        raise ObservationError(f"observation: not a msgpack message ({error})") from error
+    if not isinstance(obs, dict):
+        raise ObservationError(f"observation: expected a dict, got a {type(obs).__name__}")
+    return obs
+
+
+class PolicyServer:
+    """Serves a `ServedPolicy` over openpi's websocket protocol.
+
+    Args:
+      policy: the policy (warm it up first: `ServedPolicy.warmup`).
+      host: bind address; default loopback only (openpi binds 0.0.0.0: pass it to serve a robot on
+        another machine, together with ``api_key``).
+      port: TCP port (openpi's 8000; 0 picks a free one, see `port` once started).
+      api_key: when set, handshakes without ``Authorization: Api-Key <api_key>`` get HTTP 401.
+    """
+
+    def __init__(
+        self,
+        policy: ServedPolicy,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        api_key: str | None = None,
+    ):
+        self.policy = policy
+        self.host = host
+        self.requested_port = port
+        self.api_key = api_key or None
+        self.port: int | None = None
+        self._metadata = msgpack_numpy.packb(policy.metadata())
+        self._executor = concurrent.futures.ThreadPoolExecutor(1, "depthcache-infer")
+        self._stop: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.connections = 0
+
+    def _process_request(self, connection, request):
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.api_key is not None:
+            header = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(header.encode(), f"Api-Key {self.api_key}".encode()):
+                logger.warning("refused %s: missing or wrong API key", connection.remote_address)
+                return connection.respond(
+                    http.HTTPStatus.UNAUTHORIZED,
+                    "Unauthorized: this server needs the header 'Authorization: Api-Key <key>'\n",
+                )
+        return None
+
+    async def _handler(self, websocket) -> None:
+        self.connections += 1
+        peer = websocket.remote_address
+        logger.info("connection from %s opened", peer)
+        loop = asyncio.get_running_loop()
+        try:
+            session = await loop.run_in_executor(self._executor, self.policy.new_session)
+            await websocket.send(self._metadata)
+        except websockets.ConnectionClosed:
+            return
+        prev_total = None
+        while True:
+            try:
+                start = time.monotonic()
+                obs = decode_observation(await websocket.recv())
+                infer_start = time.monotonic()
+                reply = await loop.run_in_executor(self._executor, self.policy.infer, session, obs)
+                reply["server_timing"] = {"infer_ms": (time.monotonic() - infer_start) * 1e3}
+                if prev_total is not None:
+                    reply["server_timing"]["prev_total_ms"] = prev_total * 1e3
+                await websocket.send(msgpack_numpy.packb(reply))
+                prev_total = time.monotonic() - start
+            except websockets.ConnectionClosed:
+                logger.info("connection from %s closed", peer)
+                break
+            except Exception:
+                text = traceback.format_exc()
+                logger.error("connection from %s: %s", peer, text.strip().splitlines()[-1])
+                try:
+                    await websocket.send(text)
+                    await websocket.close(websockets.frames.CloseCode.INTERNAL_ERROR, CLOSE_REASON)
+                except websockets.ConnectionClosed:
+                    pass
+                break
+
+    async def run(self, ready: threading.Event | None = None) -> None:
+        """Serves until `stop`; sets `port` (and ``ready``) once listening."""
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        async with ws_server.serve(
+            self._handler,
+            self.host,
+            self.requested_port,
+            compression=None,
+            max_size=None,
+            process_request=self._process_request,
+        ) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            logger.info("serving on ws://%s:%d", self.host, self.port)
+            if ready is not None:
+                ready.set()
+            await self._stop.wait()
+
+    def serve_forever(self) -> None:
+        """Blocks serving (Ctrl-C stops)."""
+        asyncio.run(self.run())
+
+    def start(self, timeout: float = 30.0) -> PolicyServer:
+        """Serves on a background thread; returns once listening (`port` is set)."""
+        ready = threading.Event()
+        self._thread = threading.Thread(
+            target=lambda: asyncio.run(self.run(ready)), name="depthcache-serve", daemon=True
+        )
+        self._thread.start()
+        if not ready.wait(timeout):
+            raise TimeoutError(f"server did not start listening within {timeout} s")
+        return self
+
+    def stop(self) -> None:
+        """Stops a server started with `start` (closes its connections)."""
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        thread = getattr(self, "_thread", None)
+        if thread is not None:
+            thread.join(10)
+        self._executor.shutdown(wait=False)
