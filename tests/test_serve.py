@@ -1,0 +1,346 @@
+"""The served policy in process: wire format, observation checks, norm stats, sessions, compiles."""
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+from serve_helpers import norm_stats, random_params, tiny_checkpoint, tiny_policy
+
+from depthcache_jax import deploy, serve
+from depthcache_jax.models.normalize import normalize, unnormalize
+from depthcache_jax.serve import msgpack_numpy
+from depthcache_jax.serve import policy as served
+from depthcache_jax.serve.observation import (
+    ObservationError,
+    ObservationSpec,
+    pad_box,
+    parse_observation,
+    resize_depth_with_pad,
+    resize_with_pad,
+)
+from depthcache_jax.serve.probe import scene_observation
+
+# ---- wire format ----------------------------------------------------------------------------
+
+
+def test_ndarray_wire_format_is_openpi_clients():
+    array = np.arange(6, dtype=np.float32).reshape(2, 3)
+    raw = msgpack.unpackb(msgpack_numpy.packb({"a": array, "n": np.int64(3)}))
+    assert raw["a"] == {
+        b"__ndarray__": True,
+        b"data": array.tobytes(),
+        b"dtype": "<f4",
+        b"shape": [2, 3],
+    }
+    assert raw["n"] == {b"__npgeneric__": True, b"data": 3, b"dtype": "<i8"}
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32, np.float64, np.int64, np.bool_])
+def test_msgpack_roundtrip(dtype):
+    array = (np.arange(24).reshape(2, 3, 4) % 2).astype(dtype)
+    out = msgpack_numpy.unpackb(msgpack_numpy.packb({"x": array[:, ::2], "s": "text", "f": 1.5}))
+    np.testing.assert_array_equal(out["x"], array[:, ::2])
+    assert out["x"].dtype == dtype and out["s"] == "text" and out["f"] == 1.5
+
+
+def test_msgpack_refuses_object_arrays():
+    with pytest.raises(ValueError, match="unsupported dtype object"):
+        msgpack_numpy.packb(np.array([{}], dtype=object))
+
+
+# ---- images and depth ---------------------------------------------------------------------------
+
+
+def test_pad_box_follows_openpi():
+    assert pad_box(180, 320, 224) == (126, 224, 49, 0)
+    assert pad_box(320, 180, 32) == (32, 18, 0, 7)
+    assert pad_box(224, 224, 224) == (224, 224, 0, 0)
+
+
+def test_resize_with_pad_pads_with_zeros_and_keeps_content():
+    image = np.full((180, 320, 3), 200, np.uint8)
+    out = resize_with_pad(image, 32)
+    height, width, top, left = pad_box(180, 320, 32)
+    assert out.shape == (32, 32, 3) and out.dtype == np.uint8
+    assert np.all(out[top : top + height] == 200)
+    assert np.all(out[:top] == 0) and np.all(out[top + height :] == 0)
+
+
+def test_depth_is_registered_to_the_image_box_with_holes_around():
+    depth = np.arange(40 * 80, dtype=np.float32).reshape(40, 80)
+    box = pad_box(90, 180, 16)  # an image of the same aspect at another resolution
+    out = resize_depth_with_pad(depth, box, 16)
+    height, width, top, left = box
+    assert np.all(out[:top] == 0) and np.all(out[top + height :] == 0)
+    assert out[top, 0] == depth[2, 2]  # nearest: the source pixel under the target centre (2.5)
+    assert set(np.unique(out[top : top + height])) <= set(np.unique(depth))
+
+
+# ---- observation checks -------------------------------------------------------------------------
+
+
+def _spec(name="tiny", needs_depth=True, stats=True, default_prompt=None):
+    return ObservationSpec(
+        serve.get_spec(name),
+        norm_stats()["state"] if stats else None,
+        needs_depth,
+        "depthcache",
+        default_prompt,
+    )
+
+
+def test_libero_observation_is_preprocessed_like_openpi():
+    obs = scene_observation(0, 0)
+    request = parse_observation(obs, _spec())
+    assert request.layout == "libero" and request.ignored == []
+    assert request.images["base_0_rgb"].shape == (32, 32, 3)
+    assert request.depth.shape == (32, 32)
+    np.testing.assert_allclose(
+        request.state, normalize(obs["observation/state"], norm_stats()["state"]), rtol=1e-6
+    )
+    assert request.prompt == obs["prompt"] and not request.reset
+
+
+def test_float_and_chw_images_convert_as_openpi():
+    obs = scene_observation(0, 0)
+    base = obs["observation/image"]
+    obs["observation/image"] = np.transpose(base, (2, 0, 1)).astype(np.float32) / 255.0
+    request = parse_observation(obs, _spec())
+    # uint8(255 * x) truncates: at most one grey level below the original before resizing
+    expected = resize_with_pad((255 * (base / np.float32(255.0))).astype(np.uint8), 32)
+    np.testing.assert_array_equal(request.images["base_0_rgb"], expected)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda o: o.pop("observation/depth"), "observation/depth: missing; compressor 'depthcache'"),
+        (lambda o: o.update({"observation/image": np.zeros((8, 8, 4), np.uint8)}),
+         r"observation/image: expected an image of shape \(H, W, 3\).*got shape \(8, 8, 4\)"),
+        (lambda o: o.update({"observation/image": np.full((8, 8, 3), 2.0, np.float32)}),
+         r"observation/image: float images must lie in \[0, 1\]"),
+        (lambda o: o.update({"observation/wrist_image": "a string"}),
+         "observation/wrist_image: expected an image array"),
+        (lambda o: o.update({"observation/state": np.zeros(5, np.float32)}),
+         r"observation/state: expected shape \(8,\).*got \(5,\)"),
+        (lambda o: o.update({"observation/state": np.full(8, np.nan, np.float32)}),
+         "observation/state: state has NaN"),
+        (lambda o: o.update({"observation/depth": np.zeros((10, 30), np.float32)}),
+         r"observation/depth: shape \(10, 30\) has another aspect ratio"),
+        (lambda o: o.update({"observation/depth": np.zeros((16, 16), np.uint16)}),
+         "millimetres"),
+        (lambda o: o.pop("prompt"), "prompt: missing"),
+        (lambda o: o.update({"reset": "yes"}), "reset: expected a bool"),
+        (lambda o: o.pop("observation/wrist_image"),
+         "observation/wrist_image: missing; config 'tiny' reads the LIBERO layout"),
+    ],
+)  # fmt: skip
+def test_bad_observations_name_the_key(change, match):
+    obs = scene_observation(0, 0)
+    change(obs)
+    with pytest.raises(ObservationError, match=match):
+        parse_observation(obs, _spec())
+
+
+def test_droid_keys_on_a_libero_server_say_so():
+    obs = {
+        "observation/exterior_image_1_left": np.zeros((16, 16, 3), np.uint8),
+        "observation/wrist_image_left": np.zeros((16, 16, 3), np.uint8),
+        "observation/joint_position": np.zeros(7),
+        "observation/gripper_position": np.zeros(1),
+        "prompt": "x",
+    }
+    with pytest.raises(ObservationError, match="looks like the DROID layout"):
+        parse_observation(obs, _spec())
+
+
+def test_droid_layout_concatenates_joints_and_gripper():
+    spec = dataclasses.replace(serve.get_spec("pi05_droid"), model=serve.get_spec("tiny").model)
+    obs = {
+        "observation/exterior_image_1_left": np.zeros((16, 16, 3), np.uint8),
+        "observation/wrist_image_left": np.zeros((16, 16, 3), np.uint8),
+        "observation/joint_position": np.arange(7.0),
+        "observation/gripper_position": 0.5,  # a scalar, as DROID's robot env gives it
+        "prompt": "x",
+    }
+    request = parse_observation(obs, ObservationSpec(spec, None, False, "identity"))
+    np.testing.assert_array_equal(request.state, [0, 1, 2, 3, 4, 5, 6, 0.5])
+
+
+def test_generic_layout_and_the_padding_camera():
+    libero = scene_observation(0, 0)
+    obs = {
+        "image": {
+            "base_0_rgb": libero["observation/image"],
+            "left_wrist_0_rgb": libero["observation/wrist_image"],
+            "right_wrist_0_rgb": np.zeros((224, 224, 3), np.uint8),
+        },
+        "image_mask": {"base_0_rgb": True, "left_wrist_0_rgb": True, "right_wrist_0_rgb": False},
+        "state": libero["observation/state"],
+        "depth": {"base_0_rgb": libero["observation/depth"]},
+        "prompt": "x",
+        "episode_id": 3,
+    }
+    request = parse_observation(obs, _spec())
+    assert request.layout == "generic" and request.ignored == ["episode_id"]
+    assert sorted(request.images) == ["base_0_rgb", "left_wrist_0_rgb"]
+    obs["image_mask"]["right_wrist_0_rgb"] = True
+    with pytest.raises(ObservationError, match="image/right_wrist_0_rgb: this server serves"):
+        parse_observation(obs, _spec())
+
+
+def test_default_prompt_and_depth_ignored_without_a_depth_compressor():
+    obs = scene_observation(0, 0)
+    del obs["prompt"]
+    request = parse_observation(obs, _spec(needs_depth=False, default_prompt="stack the cubes"))
+    assert request.prompt == "stack the cubes" and request.depth is None
+    assert request.ignored == ["observation/depth"]
+
+
+# ---- norm stats and checkpoints -----------------------------------------------------------------
+
+
+def test_norm_stats_come_from_the_single_asset_dir(tmp_path):
+    with pytest.raises(FileNotFoundError, match="found none"):
+        serve.resolve_norm_stats(tmp_path)
+    stats = serve.resolve_norm_stats(tiny_checkpoint())
+    np.testing.assert_array_equal(stats["actions"].q99, norm_stats()["actions"].q99)
+    (tiny_checkpoint() / "assets" / "other").mkdir(exist_ok=True)
+    try:
+        with pytest.raises(FileNotFoundError, match=r"found \['libero', 'other'\]"):
+            serve.resolve_norm_stats(tiny_checkpoint())
+        assert serve.resolve_norm_stats(tiny_checkpoint(), asset_id="libero") is not None
+    finally:
+        (tiny_checkpoint() / "assets" / "other").rmdir()
+    assert serve.resolve_norm_stats(tiny_checkpoint(), path="none") is None
+
+
+def test_actions_are_unnormalised_and_cut_to_the_robot():
+    policy = tiny_policy()
+    raw = serve.ServedPolicy(
+        policy.spec, policy.params, policy.compressor, policy.tokenizer, None,
+        buckets=policy.buckets,
+    )  # fmt: skip
+    obs = scene_observation(5, 0)
+    # The state never reaches pi05_libero-style models (no state in the prompt), so both see the
+    # same inputs and draw the same noise.
+    normalised = raw.infer(raw.new_session(), obs)["actions"]
+    reply = policy.infer(policy.new_session(), obs)
+    assert reply["actions"].shape == (10, 7) and reply["actions"].dtype == np.float32
+    np.testing.assert_allclose(
+        reply["actions"], unnormalize(normalised, norm_stats()["actions"]), rtol=1e-5, atol=1e-6
+    )
+
+
+def test_state_goes_into_the_prompt_only_where_the_config_says():
+    policy = tiny_policy()
+    state = np.linspace(-1, 1, 8, dtype=np.float32)
+    without = policy.tokenize("pick up the red cube", None)
+    droid = serve.ServedPolicy(
+        dataclasses.replace(policy.spec, state_in_prompt=True), policy.params,
+        policy.compressor, policy.tokenizer,
+    )  # fmt: skip
+    tokens, mask = droid.tokenize("pick up the red cube", state)
+    assert mask.sum() > without[1].sum()
+    assert "state" in policy.tokenizer.decode(tokens)
+    with pytest.raises(ObservationError, match="exceed the model's max_token_len 48"):
+        policy.tokenize("pick up the red cube " * 10, None)
+
+
+# ---- sessions, compression, compiles --------------------------------------------------------------
+
+
+def _episode(policy, session, seed, calls, reset_at=None):
+    replies = []
+    for t in range(calls):
+        obs = scene_observation(seed, t)
+        if t == reset_at:
+            obs["reset"] = True
+        replies.append(policy.infer(session, obs))
+    return replies
+
+
+def test_tokens_go_down_and_no_call_compiles():
+    policy = tiny_policy()
+    traces = dict(served.TRACES)
+    compiles = deploy.BACKEND_COMPILES["count"]
+    session = policy.new_session()
+    replies = _episode(policy, session, 0, 12, reset_at=8)
+    tokens = [r["compression"]["image_tokens"] for r in replies]
+    # Call 0 sees nothing yet: all 32. From call 1 the wrist view merges (the previous chunk is in
+    # transit); the primary view merges its far wall once its 3 warmup frames are over.
+    assert tokens[0] == 32 and tokens[1] < 32, tokens
+    assert min(tokens[4:8]) < tokens[1] and min(tokens) <= 24, tokens
+    assert tokens[8] == 32 and tokens[9] < 32, tokens  # `reset` starts a new episode
+    assert [r["compression"]["episode"] for r in replies] == [0] * 8 + [1] * 4
+    assert {r["compression"]["bucket"] for r in replies} >= {24, 32}
+    assert all(np.isfinite(r["actions"]).all() for r in replies)
+    assert dict(served.TRACES) == traces, "a call re-traced a jitted piece"
+    assert deploy.BACKEND_COMPILES["count"] == compiles, "a call compiled after warmup"
+
+
+def test_interleaved_sessions_equal_separate_ones():
+    policy = tiny_policy()
+    alone = [_episode(policy, policy.new_session(), seed, 7) for seed in (1, 2)]
+    sessions = [policy.new_session(), policy.new_session()]
+    mixed = [[], []]
+    for t in range(7):
+        for index, seed in enumerate((1, 2)):
+            mixed[index].append(policy.infer(sessions[index], scene_observation(seed, t)))
+    for index in range(2):
+        for a, b in zip(alone[index], mixed[index], strict=True):
+            np.testing.assert_array_equal(a["actions"], b["actions"])
+            assert a["compression"]["image_tokens"] == b["compression"]["image_tokens"]
+    assert not np.array_equal(alone[0][-1]["actions"], alone[1][-1]["actions"])
+
+
+def test_a_bad_observation_leaves_the_session_unchanged():
+    policy = tiny_policy()
+    session = policy.new_session()
+    policy.infer(session, scene_observation(0, 0))
+    before = dataclasses.replace(session)
+    bad = scene_observation(0, 1)
+    del bad["observation/depth"]
+    with pytest.raises(ObservationError):
+        policy.infer(session, bad)
+    assert session.calls == before.calls == 1 and session.compressor is before.compressor
+
+
+@pytest.mark.parametrize(
+    "name, overrides, tokens",
+    [("tome_uniform", {}, 2 * 10), ("fastv", {"prune_layer": 1}, 20)],
+)
+def test_baselines_serve_without_depth(name, overrides, tokens):
+    spec = serve.get_spec("tiny")
+    policy = serve.ServedPolicy(
+        spec,
+        random_params("tiny"),
+        serve.make_compressor(spec, name, overrides),
+        serve.make_tokenizer(spec),
+        norm_stats(),
+    )
+    obs = scene_observation(0, 0)
+    reply = policy.infer(policy.new_session(), obs)
+    assert reply["compression"]["image_tokens"] == tokens  # ⌈0.6·16⌉ per view; FastV ⌈0.6·32⌉
+    assert reply["compression"]["ignored_keys"] == ["observation/depth"]
+    del obs["observation/depth"]
+    assert policy.infer(policy.new_session(), obs)["actions"].shape == (10, 7)
+
+
+def test_metadata_reports_the_compression():
+    meta = tiny_policy().metadata()
+    assert meta["compression"]["image_tokens"] == 32 and meta["compression"]["rho"] == 1.0
+    assert meta["compression"]["image_tokens_full"] == 32
+    assert meta["action_horizon"] == 10 and meta["action_dim"] == 7
+    assert meta["depth_key"] == "observation/depth"
+    msgpack_numpy.packb(meta)  # serialisable
+
+
+def test_bad_compressor_settings_are_refused():
+    spec = serve.get_spec("tiny")
+    with pytest.raises(TypeError, match="unknown config field"):
+        serve.make_compressor(spec, "depthcache", {"warmup": 3})
+    fastv = serve.make_compressor(spec, "fastv")  # prunes after layer 2 of the tiny model's 2
+    with pytest.raises(ValueError, match="prunes after layer 2, the model has 2 layers"):
+        serve.ServedPolicy(spec, random_params("tiny"), fastv, serve.make_tokenizer(spec))
