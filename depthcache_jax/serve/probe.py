@@ -7,6 +7,7 @@ Every command prints one JSON document to stdout. The tests and
 ``experiments/serve_load.py`` use it; it is also a worked example of the client side.
 
 Commands:
+  metadata connect and print the server's metadata
   episode  connect, read the metadata, send --calls LIBERO observations with depth; per call the
            action shape, finiteness, image tokens, ρ, timings (and the actions with --actions)
   bad      one good connection A, one connection B that sends a bad observation (--kind), then A
@@ -102,6 +103,10 @@ def _run_sequence(client, seed: int, calls: int, with_actions: bool, reset_at=No
         reply = client.infer(obs)
         records.append(_record(reply, (time.perf_counter() - start) * 1e3, with_actions))
     return records
+
+
+def cmd_metadata(args) -> dict:
+    return _client(args, args.api_key).get_server_metadata()
 
 
 def cmd_episode(args) -> dict:
@@ -236,7 +241,7 @@ def cmd_resize(args) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("command", choices=("episode", "bad", "auth", "load", "resize"))
+    parser.add_argument("command", choices=("metadata", "episode", "bad", "auth", "load", "resize"))
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8000)
     parser.add_argument("--api-key", default=None)
