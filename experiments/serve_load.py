@@ -7,7 +7,8 @@ bucket compiled first) and runs ``depthcache_jax/serve/probe.py`` under the open
 environment (``.venv-client``):
 
 * ``episode``: one client, ``--calls`` LIBERO observations (224² images, 112² depth, a static
-  tabletop) in sequence: client round trip and the server's ``infer_ms`` (p50/p99), image tokens;
+  tabletop) in sequence, ``--rounds`` times with the compressors interleaved: client round trip,
+  the server's ``infer_ms`` and its encode / compressor / model split (p50/p99), image tokens;
 * ``load``: ``--clients`` clients × ``--calls`` calls at once (model calls are serialised on one
   worker thread), then each sequence replayed alone: p50/p99 round trip, throughput, and whether
   any reply differs from its replay (mixed state).
@@ -51,38 +52,66 @@ def percentiles(values) -> dict:
     return {"p50": float(np.percentile(values, 50)), "p99": float(np.percentile(values, 99))}
 
 
-def measure(config, compressor, args, client) -> dict:
+def start(config, compressor, args):
     policy = serve.ServedPolicy.from_checkpoint(
         serve.get_spec(config), args.checkpoint, compressor=compressor
     )
     warm = policy.warmup("all")
-    server = serve.PolicyServer(policy, "127.0.0.1", 0).start()
+    return policy, warm, serve.PolicyServer(policy, "127.0.0.1", 0).start()
+
+
+def measure_config(config, args, client) -> list[dict]:
+    """All compressors of one config, their episodes interleaved over ``--rounds`` rounds (a
+    shared, loaded CPU drifts; interleaving spreads the drift over every compressor)."""
+    names = args.compressors.split(",")
+    servers = {name: start(config, name, args) for name in names}
+    episodes = {name: [] for name in names}
+    loads = {}
     try:
-        episode = run_probe(client, "episode", "--port", server.port, "--calls", args.calls)
-        load = run_probe(
-            client, "load", "--port", server.port, "--clients", args.clients, "--calls", args.calls
-        )
+        for _ in range(args.rounds):
+            for name in names:
+                port = servers[name][2].port
+                episodes[name] += run_probe(
+                    client, "episode", "--port", port, "--calls", args.calls
+                )["calls"][1:]  # a connection's first call initialises its session: left out
+        for name in names:
+            port = servers[name][2].port
+            loads[name] = run_probe(
+                client, "load", "--port", port, "--clients", args.clients, "--calls", args.calls
+            )
     finally:
-        server.stop()
-    calls = episode["calls"][1:]  # the first call of a connection initialises its session
-    tokens = [c["compression"]["image_tokens"] for c in episode["calls"]]
-    return {
-        "config": config,
-        "compressor": compressor,
-        "weights": policy.source,
-        "warmup_s": warm["seconds"],
-        "image_tokens_full": policy.num_tokens,
-        "episode": {
-            "calls": len(episode["calls"]),
-            "round_trip_ms": percentiles([c["round_trip_ms"] for c in calls]),
-            "infer_ms": percentiles([c["server_timing"]["infer_ms"] for c in calls]),
-            "model_ms": percentiles([c["compression"]["model_ms"] for c in calls]),
-            "compress_ms": percentiles([c["compression"]["compress_ms"] for c in calls]),
-            "image_tokens_mean": sum(tokens) / len(tokens),
-            "image_tokens": tokens,
-        },
-        "load": load,
-    }
+        for _, _, server in servers.values():
+            server.stop()
+    rows = []
+    for name in names:
+        policy, warm, _ = servers[name]
+        calls = episodes[name]
+        tokens = [c["compression"]["image_tokens"] for c in calls]
+        rows.append(
+            {
+                "config": config,
+                "compressor": name,
+                "weights": policy.source,
+                "warmup_s": warm["seconds"],
+                "image_tokens_full": policy.num_tokens,
+                "buckets": list(policy.buckets),
+                "episode": {
+                    "calls": len(calls),
+                    "round_trip_ms": percentiles([c["round_trip_ms"] for c in calls]),
+                    "infer_ms": percentiles([c["server_timing"]["infer_ms"] for c in calls]),
+                    "preprocess_ms": percentiles(
+                        [c["compression"]["preprocess_ms"] for c in calls]
+                    ),
+                    "encode_ms": percentiles([c["compression"]["encode_ms"] for c in calls]),
+                    "model_ms": percentiles([c["compression"]["model_ms"] for c in calls]),
+                    "compress_ms": percentiles([c["compression"]["compress_ms"] for c in calls]),
+                    "image_tokens_mean": sum(tokens) / len(tokens),
+                    "buckets_used": sorted({c["compression"]["bucket"] for c in calls}),
+                },
+                "load": loads[name],
+            }
+        )
+    return rows
 
 
 def markdown(result: dict) -> str:
@@ -98,19 +127,22 @@ def markdown(result: dict) -> str:
         "- client: the published openpi-client in its own venv (probe.py), loopback; "
         "observations 224² uint8 images + 112² float32 depth (LIBERO layout, static tabletop)",
         "",
-        "## One robot (sequential calls, first call of the connection excluded)",
+        f"## One robot ({result['rounds']} connections × {result['calls']} sequential calls, "
+        "compressors interleaved; each connection's first call left out)",
         "",
-        "| config | compressor | tokens (mean of N) | round trip p50 / p99 ms | server infer p50 | "
-        "model p50 | compressor p50 |",
-        "|---|---|---|---|---|---|---|",
+        "| config | compressor | tokens (mean of N) | buckets used | round trip p50 / p99 ms | "
+        "server infer p50 | preprocess p50 | encode p50 | compressor p50 | model p50 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in result["rows"]:
         e = row["episode"]
         lines.append(
             f"| {row['config']} | {row['compressor']} | {e['image_tokens_mean']:.1f} of "
-            f"{row['image_tokens_full']} | {e['round_trip_ms']['p50']:.1f} / "
+            f"{row['image_tokens_full']} | {e['buckets_used']} | {e['round_trip_ms']['p50']:.1f} / "
             f"{e['round_trip_ms']['p99']:.1f} | {e['infer_ms']['p50']:.1f} | "
-            f"{e['model_ms']['p50']:.1f} | {e['compress_ms']['p50']:.2f} |"
+            f"{e['preprocess_ms']['p50']:.1f} | {e['encode_ms']['p50']:.1f} | "
+            f"{e['compress_ms']['p50']:.2f} | "
+            f"{e['model_ms']['p50']:.1f} |"
         )
     lines += [
         "",
@@ -147,6 +179,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="one checkpoint for all configs")
     parser.add_argument("--clients", type=int, default=4)
     parser.add_argument("--calls", type=int, default=25)
+    parser.add_argument("--rounds", type=int, default=3, help="episodes per compressor")
     parser.add_argument("--client-python", default=str(ROOT / ".venv-client" / "bin" / "python"))
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args()
@@ -154,10 +187,10 @@ def main() -> None:
         raise SystemExit(f"no openpi-client environment at {args.client_python} (see .ci/run)")
     rows = []
     for config in args.configs.split(","):
-        for compressor in args.compressors.split(","):
-            print(f"{config} / {compressor} ...", flush=True)
-            rows.append(measure(config, compressor, args, args.client_python))
-            print(json.dumps({k: rows[-1][k] for k in ("episode",)})[:300], flush=True)
+        print(f"{config} ...", flush=True)
+        rows += measure_config(config, args, args.client_python)
+        for row in rows[-len(args.compressors.split(",")) :]:
+            print(row["compressor"], json.dumps(row["episode"])[:300], flush=True)
     meta = provenance()
     result = {
         "provenance": meta,
@@ -165,6 +198,7 @@ def main() -> None:
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "clients": args.clients,
         "calls": args.calls,
+        "rounds": args.rounds,
         "rows": rows,
     }
     device = re.sub(r"[^a-z0-9]+", "_", meta["device"].split(":")[0].lower())
