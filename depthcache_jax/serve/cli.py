@@ -118,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     server.start()
     print(f"serving on ws://{args.host}:{server.port}", flush=True)
     try:
-        server._thread.join()
+        server.join()
     except KeyboardInterrupt:
         server.stop()
     return 0

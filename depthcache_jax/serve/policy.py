@@ -48,6 +48,7 @@ from depthcache_jax.rollout import loop_views
 from depthcache_jax.serve.observation import (
     ObservationError,
     ObservationSpec,
+    Request,
     parse_observation,
 )
 from depthcache_jax.serve.specs import PolicySpec
@@ -301,14 +302,13 @@ class ServedPolicy:
 
     def new_session(self) -> Session:
         """A fresh robot: episode 0, nothing seen yet."""
-        return self._fresh_session(Session(None, None, None, episode=-1))
+        return self._episode_start(episode=0, calls=0)
 
-    def _fresh_session(self, session: Session) -> Session:
-        episode = session.episode + 1
+    def _episode_start(self, episode: int, calls: int) -> Session:
         key = jax.random.fold_in(jax.random.key(self.seed ^ 0x5EED), episode)
         state, attention = _fresh(self.compressor, key)
         chunk = np.zeros((self.spec.model.action_horizon, self.spec.action_dim), np.float32)
-        return Session(state, attention, chunk, episode=episode, call=0, calls=session.calls)
+        return Session(state, attention, chunk, episode=episode, call=0, calls=calls)
 
     def tokenize(self, prompt: str, state: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """``(tokens [L], mask [L])`` padded to the model's ``max_token_len`` (a too long prompt
@@ -338,52 +338,19 @@ class ServedPolicy:
         start = time.perf_counter()
         request = parse_observation(obs, self.observation_spec)
         prompt_state = request.state if self.spec.state_in_prompt else None
-        text_tokens, text_mask = self.tokenize(request.prompt, prompt_state)
-        current = self._fresh_session(session) if request.reset else session
+        text = self.tokenize(request.prompt, prompt_state)
+        current = (
+            self._episode_start(session.episode + 1, session.calls) if request.reset else session
+        )
         prepared = time.perf_counter()
-
-        tokens = models.encode_images(self.spec.model, self.params, {
-            camera: image[None] for camera, image in request.images.items()
-        })  # fmt: skip
-        tokens = jax.block_until_ready(tokens)
+        tokens = jax.block_until_ready(self._encode(request))
         encoded = time.perf_counter()
-        depth = tuple(
-            request.depth if view.depth_shape is not None else None
-            for view in self.compressor.views
-        )
-        if any(view.depth_shape is not None for view in self.compressor.views) and (
-            request.depth is None
-        ):
-            # Baselines read no depth but their frame check wants the primary view's map.
-            depth = tuple(
-                np.zeros(view.depth_shape, np.float32) if view.depth_shape is not None else None
-                for view in self.compressor.views
-            )
-        reduced, compressor_state = jax.block_until_ready(
-            _compress(
-                self.compressor,
-                current.compressor,
-                tokens,
-                depth,
-                current.attention,
-                current.chunk,
-                np.bool_(request.carrying),
-            )
-        )
+        reduced, compressor_state = jax.block_until_ready(self._compress(current, tokens, request))
         compressed = time.perf_counter()
         count = int(reduced.num_tokens)  # the one host sync the bucket choice needs
         bucket = select_bucket(count, self.buckets)
         actions, attention, used = jax.block_until_ready(
-            _act(
-                self._act_spec(bucket),
-                self.params,
-                reduced,
-                text_tokens,
-                text_mask,
-                np.uint32(self.seed),
-                np.int32(current.episode),
-                np.int32(current.call),
-            )
+            self._model_call(bucket, reduced, text, current.episode, current.call)
         )
         acted = time.perf_counter()
 
@@ -420,6 +387,43 @@ class ServedPolicy:
             "policy_timing": {"infer_ms": infer_ms},
             "compression": compression,
         }
+
+    def _encode(self, request: Request):
+        images = {camera: image[None] for camera, image in request.images.items()}
+        return models.encode_images(self.spec.model, self.params, images)
+
+    def _compress(self, session: Session, tokens, request: Request):
+        depth = []
+        for view in self.compressor.views:
+            if view.depth_shape is None:
+                depth.append(None)
+            elif request.depth is None:
+                # A baseline reads no depth, but the frame check wants the primary view's map.
+                depth.append(np.zeros(view.depth_shape, np.float32))
+            else:
+                depth.append(request.depth)
+        return _compress(
+            self.compressor,
+            session.compressor,
+            tokens,
+            tuple(depth),
+            session.attention,
+            session.chunk,
+            np.bool_(request.carrying),
+        )
+
+    def _model_call(self, capacity: int, reduced: Reduced, text, episode: int, call: int):
+        text_tokens, text_mask = text
+        return _act(
+            self._act_spec(capacity),
+            self.params,
+            reduced,
+            text_tokens,
+            text_mask,
+            np.uint32(self.seed),
+            np.int32(episode),
+            np.int32(call),
+        )
 
     def _act_spec(self, capacity: int) -> _ActSpec:
         prune = self.compressor.model_prune(capacity) if self.compressor.kind == MODEL else None
@@ -476,35 +480,11 @@ class ServedPolicy:
                     self.first_call_tokens = reply["compression"]["image_tokens"]
         if mode == "all":
             session = self.new_session()
-            observation = self.example_observation()
-            request = parse_observation(observation, self.observation_spec)
+            request = parse_observation(self.example_observation(), self.observation_spec)
             text = self.tokenize(request.prompt, None)
-            tokens = models.encode_images(self.spec.model, self.params, {
-                camera: image[None] for camera, image in request.images.items()
-            })  # fmt: skip
-            depth = tuple(
-                (
-                    request.depth
-                    if request.depth is not None
-                    else np.zeros(v.depth_shape, np.float32)
-                )
-                if v.depth_shape is not None
-                else None
-                for v in self.compressor.views
-            )
-            reduced, _ = _compress(
-                self.compressor, session.compressor, tokens, depth, session.attention,
-                session.chunk, np.bool_(False),
-            )  # fmt: skip
-            for bucket in self.buckets:
-                if bucket in compiled:
-                    continue
-                jax.block_until_ready(
-                    _act(
-                        self._act_spec(bucket), self.params, reduced, *text,
-                        np.uint32(self.seed), np.int32(0), np.int32(0),
-                    )
-                )  # fmt: skip
+            reduced, _ = self._compress(session, self._encode(request), request)
+            for bucket in sorted(set(self.buckets) - set(compiled)):
+                jax.block_until_ready(self._model_call(bucket, reduced, text, 0, 0))
                 compiled.append(bucket)
         return {"seconds": time.perf_counter() - start, "buckets": sorted(set(compiled))}
 

@@ -87,7 +87,11 @@ class PolicyServer:
         self._executor = concurrent.futures.ThreadPoolExecutor(1, "depthcache-infer")
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self.connections = 0
+        self._thread: threading.Thread | None = None
+        if host not in ("127.0.0.1", "localhost", "::1") and self.api_key is None:
+            logger.warning(
+                "serving on %s without an API key: anyone who reaches it can use it", host
+            )
 
     def _process_request(self, connection, request):
         if request.path == "/healthz":
@@ -103,7 +107,6 @@ class PolicyServer:
         return None
 
     async def _handler(self, websocket) -> None:
-        self.connections += 1
         peer = websocket.remote_address
         logger.info("connection from %s opened", peer)
         loop = asyncio.get_running_loop()
@@ -170,11 +173,15 @@ class PolicyServer:
             raise TimeoutError(f"server did not start listening within {timeout} s")
         return self
 
+    def join(self) -> None:
+        """Blocks until a server started with `start` stops."""
+        if self._thread is not None:
+            self._thread.join()
+
     def stop(self) -> None:
         """Stops a server started with `start` (closes its connections)."""
         if self._loop is not None and self._stop is not None:
             self._loop.call_soon_threadsafe(self._stop.set)
-        thread = getattr(self, "_thread", None)
-        if thread is not None:
-            thread.join(10)
+        if self._thread is not None:
+            self._thread.join(10)
         self._executor.shutdown(wait=False)
