@@ -344,3 +344,13 @@ def test_bad_compressor_settings_are_refused():
     fastv = serve.make_compressor(spec, "fastv")  # prunes after layer 2 of the tiny model's 2
     with pytest.raises(ValueError, match="prunes after layer 2, the model has 2 layers"):
         serve.ServedPolicy(spec, random_params("tiny"), fastv, serve.make_tokenizer(spec))
+
+
+def test_pi05_specs_build_their_layouts(tmp_path):
+    droid = serve.get_spec("pi05_droid")
+    compressor = serve.make_compressor(droid, "depthcache")
+    assert compressor.config.actions.gripper == 7 and droid.action_dim == 8
+    assert [v.grid for v in compressor.views] == [(16, 16), (16, 16)]
+    assert compressor.views[0].depth_shape == (224, 224)
+    with pytest.raises(FileNotFoundError, match="--tokenizer: PaliGemma's SentencePiece model"):
+        serve.make_tokenizer(droid, tmp_path / "missing.model")
