@@ -8,7 +8,7 @@ import pytest
 from serve_helpers import norm_stats, random_params, tiny_checkpoint, tiny_policy
 
 from depthcache_jax import deploy, serve
-from depthcache_jax.models.normalize import normalize, unnormalize
+from depthcache_jax.models.normalize import normalize, save_norm_stats, unnormalize
 from depthcache_jax.serve import msgpack_numpy
 from depthcache_jax.serve import policy as served
 from depthcache_jax.serve.observation import (
@@ -206,13 +206,18 @@ def test_norm_stats_come_from_the_single_asset_dir(tmp_path):
         serve.resolve_norm_stats(tmp_path)
     stats = serve.resolve_norm_stats(tiny_checkpoint())
     np.testing.assert_array_equal(stats["actions"].q99, norm_stats()["actions"].q99)
-    (tiny_checkpoint() / "assets" / "other").mkdir(exist_ok=True)
-    try:
-        with pytest.raises(FileNotFoundError, match=r"found \['libero', 'other'\]"):
-            serve.resolve_norm_stats(tiny_checkpoint())
-        assert serve.resolve_norm_stats(tiny_checkpoint(), asset_id="libero") is not None
-    finally:
-        (tiny_checkpoint() / "assets" / "other").rmdir()
+    # openpi's asset ids may be nested (pi05_libero: physical-intelligence/libero)
+    nested = tmp_path / "assets" / "physical-intelligence" / "libero"
+    nested.mkdir(parents=True)
+    save_norm_stats(nested / "norm_stats.json", norm_stats())
+    assert serve.resolve_norm_stats(tmp_path) is not None
+    (tmp_path / "assets" / "droid").mkdir()
+    save_norm_stats(tmp_path / "assets" / "droid" / "norm_stats.json", norm_stats())
+    with pytest.raises(
+        FileNotFoundError, match=r"found \['droid', 'physical-intelligence/libero'\]"
+    ):
+        serve.resolve_norm_stats(tmp_path)
+    assert serve.resolve_norm_stats(tmp_path, asset_id="physical-intelligence/libero") is not None
     assert serve.resolve_norm_stats(tiny_checkpoint(), path="none") is None
 
 

@@ -553,17 +553,16 @@ def resolve_norm_stats(
         return None
     assets = pathlib.Path(checkpoint).expanduser() / "assets"
     if asset_id is None:
-        candidates = (
-            sorted(p.name for p in assets.iterdir() if p.is_dir()) if assets.is_dir() else []
-        )
-        if len(candidates) != 1:
-            found = f"found {candidates}" if candidates else "found none"
+        # Asset ids may hold a slash (openpi's pi05_libero: physical-intelligence/libero).
+        found = sorted(p.parent for p in assets.rglob("norm_stats.json")) if assets.is_dir() else []
+        if len(found) != 1:
+            listed = [str(p.relative_to(assets)) for p in found]
             raise FileNotFoundError(
-                f"{assets}: need exactly one assets/<asset_id>/norm_stats.json ({found}); pass "
-                "--asset-id, --norm-stats PATH, or --norm-stats none for a policy trained on raw "
-                "actions"
+                f"{assets}: need exactly one assets/<asset_id>/norm_stats.json (found "
+                f"{listed or 'none'}); pass --asset-id, --norm-stats PATH, or --norm-stats none "
+                "for a policy trained on raw actions"
             )
-        asset_id = candidates[0]
+        asset_id = str(found[0].relative_to(assets))
     file = assets / asset_id / "norm_stats.json"
     if not file.is_file():
         raise FileNotFoundError(f"{file}: no norm stats (pass --norm-stats PATH or none)")
