@@ -325,3 +325,85 @@ def test_prefix_positions_match_loop_reference(image_mask, text_mask, ids, expli
         valid = np.concatenate([image_mask[b], text_mask[b]])
         np.testing.assert_array_equal(np.asarray(positions[b])[valid], np.asarray(expected)[valid])
         assert int(offset[b]) == expected_offset
+
+
+# ---- openpi's numerics (issue 12, item 5) ---------------------------------------------------------
+
+
+def _resize_reference(images, height, width):
+    """openpi's model-side resize_with_pad: jax.image.resize with its default antialiasing."""
+    batch, in_h, in_w, channels = images.shape
+    ratio = max(in_w / width, in_h / height)
+    new_h, new_w = int(in_h / ratio), int(in_w / ratio)
+    resized = jnp.clip(jax.image.resize(images, (batch, new_h, new_w, channels), "linear"), -1, 1)
+    top, left = (height - new_h) // 2, (width - new_w) // 2
+    pads = ((0, 0), (top, height - new_h - top), (left, width - new_w - left), (0, 0))
+    return jnp.pad(resized, pads, constant_values=-1.0)
+
+
+@pytest.mark.parametrize("shape", [(180, 320), (100, 50)], ids=["shrink", "enlarge"])
+def test_resize_with_pad_antialiases_like_openpi(shape):
+    noisy = np.random.default_rng(0).uniform(-1, 1, (2, *shape, 3)).astype(np.float32)
+    out = pi05.resize_with_pad(jnp.asarray(noisy), 224, 224)
+    assert out.shape == (2, 224, 224, 3)
+    np.testing.assert_allclose(out, _resize_reference(jnp.asarray(noisy), 224, 224), atol=1e-6)
+    if shape == (180, 320):  # a noisy shrink is where sampling and averaging differ
+        new_h = int(180 / (320 / 224))
+        aliased = jax.image.resize(noisy, (2, new_h, 224, 3), "linear", antialias=False)
+        top = (224 - new_h) // 2
+        assert np.abs(np.asarray(out[:, top : top + new_h]) - np.asarray(aliased)).max() > 0.1
+
+
+def test_euler_times_accumulate_dt_in_float32_like_openpi():
+    times, time = [], np.float32(1.0)
+    for _ in range(10):
+        times.append(time)
+        time = np.float32(time + np.float32(-0.1))
+    np.testing.assert_array_equal(pi05.euler_times(10), np.asarray(times, np.float32))
+    assert pi05.euler_times(10)[3] != np.float32(0.7)  # the drift openpi's loop has
+
+
+def test_bf16_heads_run_in_float32_and_modulation_in_bf16(params):
+    """openpi's placement in bf16: f32 inputs promote the bf16 time-MLP / action_in_proj weights;
+    the adaRMS modulation Dense runs in bf16 on the bf16-rounded condition."""
+    bf16 = jax.tree.map(lambda x: x.astype(jnp.bfloat16), params)
+    config = CONFIG.replace(dtype="bfloat16")
+    time = jnp.array([0.7, 0.3], jnp.float32)
+    cond = pi05._time_condition(config, bf16, time)
+    assert cond.dtype == jnp.float32
+    up = lambda p: jax.tree.map(lambda x: x.astype(jnp.float32), p)
+    expected = pi05._time_condition(
+        CONFIG, {k: up(bf16[k]) for k in ("time_mlp_in", "time_mlp_out")}, time
+    )
+    np.testing.assert_array_equal(cond, expected)
+    assert (
+        pi05._dense(bf16["action_in_proj"], jnp.ones((1, 2, 32), jnp.float32)).dtype == jnp.float32
+    )
+    assert (
+        pi05._dense(bf16["action_out_proj"], jnp.ones((1, 2, 32), jnp.bfloat16)).dtype
+        == jnp.bfloat16
+    )
+
+    from depthcache_jax.models.gemma import AdaRMSNorm
+
+    dense = jax.tree.map(lambda p: p[0], bf16["PaliGemma"]["llm"]["layers"]["pre_attention_norm_1"])
+    x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 4, 32)), jnp.bfloat16)
+    _, gate = AdaRMSNorm().apply({"params": dense}, x, cond)
+    kernel, bias = dense["Dense_0"]["kernel"], dense["Dense_0"]["bias"]
+    modulation = cond.astype(jnp.bfloat16) @ kernel + bias
+    assert gate.dtype == jnp.bfloat16
+    np.testing.assert_array_equal(gate[:, 0], jnp.split(modulation, 3, axis=-1)[2])
+
+
+def test_euler_update_rounds_dt_v_to_the_velocity_dtype():
+    """openpi's ``x_t + dt · v_t``: the product in v_t's dtype (bf16), the sum in f32."""
+    rng = np.random.default_rng(4)
+    x_t = jnp.asarray(rng.normal(size=(2, 10, 32)), jnp.float32)
+    v_t = jnp.asarray(rng.normal(size=(2, 10, 32)), jnp.bfloat16)
+    out = pi05.euler_update(x_t, v_t, 3)
+    assert out.dtype == jnp.float32
+    product = (jnp.bfloat16(-1.0 / 3) * v_t).astype(jnp.float32)
+    np.testing.assert_array_equal(out, x_t + product)
+    assert (
+        np.abs(np.asarray(out - (x_t + np.float32(-1.0 / 3) * v_t.astype(jnp.float32)))).max() > 0
+    )

@@ -71,6 +71,8 @@ class AdaRMSNorm(nn.Module):
     """pi0.5's adaptive norm: ``Dense_0(cond)`` → (scale, shift, gate), zero-initialised.
 
     Returns ``(rms(x)·(1 + scale) + shift, gate)``; ``cond`` is ``[B, C]``, broadcast over tokens.
+    As in openpi, the modulation ``Dense`` runs in ``x``'s dtype (bf16 at inference: the f32 time
+    condition is rounded to bf16 first); the scale-and-shift itself is computed in f32.
     """
 
     @nn.compact
@@ -82,8 +84,9 @@ class AdaRMSNorm(nn.Module):
             3 * width,
             kernel_init=nn.initializers.zeros_init(),
             bias_init=nn.initializers.zeros_init(),
+            dtype=x.dtype,
             name="Dense_0",
-        )(cond.astype(jnp.float32))
+        )(cond)
         scale, shift, gate = jnp.split(modulation[:, None, :], 3, axis=-1)
         normed = _rms(x) * (1.0 + scale) + shift
         return normed.astype(x.dtype), gate.astype(x.dtype)
@@ -263,8 +266,14 @@ class Embedder(nn.Module):
         )
 
     def __call__(self, tokens: jax.Array) -> jax.Array:
-        embedded = jnp.take(self.input_embedding, tokens, axis=0).astype(self.dtype)
-        return embedded * jnp.sqrt(jnp.asarray(self.width, jnp.float32)).astype(self.dtype)
+        return embed_tokens(self.input_embedding, tokens, self.dtype)
+
+
+def embed_tokens(table: jax.Array, tokens: jax.Array, dtype: jnp.dtype) -> jax.Array:
+    """openpi's ``embed``: look up, scale by sqrt(W0) in the table's dtype, then cast to ``dtype``."""
+    embedded = jnp.take(table, tokens, axis=0)
+    scale = jnp.sqrt(jnp.asarray(table.shape[-1], jnp.float32)).astype(embedded.dtype)
+    return (embedded * scale).astype(dtype)
 
 
 class Gemma(nn.Module):

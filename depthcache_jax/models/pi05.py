@@ -82,7 +82,10 @@ def _dense_params(key: jax.Array, in_dim: int, out_dim: int) -> dict[str, jax.Ar
     return {"bias": jnp.zeros((out_dim,), jnp.float32), "kernel": kernel}
 
 
-def _dense(params: Mapping[str, jax.Array], x: jax.Array, dtype: jnp.dtype) -> jax.Array:
+def _dense(params: Mapping[str, jax.Array], x: jax.Array) -> jax.Array:
+    """openpi's ``nnx.Linear`` heads (no dtype): computed in the promoted dtype of input and kernel,
+    so f32 inputs (noisy actions, the time embedding) promote bf16 weights to f32."""
+    dtype = jnp.promote_types(x.dtype, params["kernel"].dtype)
     return x.astype(dtype) @ params["kernel"].astype(dtype) + params["bias"].astype(dtype)
 
 
@@ -126,16 +129,20 @@ def init_params(config: ModelConfig, key: jax.Array) -> dict:
 def resize_with_pad(
     images: jax.Array, height: int, width: int, pad_value: float = -1.0
 ) -> jax.Array:
-    """Bilinear resize of ``[B, h, w, C]`` to fit ``height × width`` with the aspect ratio kept,
-    centred and padded with ``pad_value`` (openpi's ``resize_with_pad``; -1 is black in [-1, 1])."""
+    """Bilinear resize of float ``[B, h, w, C]`` in [-1, 1] to fit ``height × width`` with the
+    aspect ratio kept, clipped to [-1, 1], centred and padded with ``pad_value`` (openpi's model-side
+    ``resize_with_pad``; -1 is black).
+
+    As openpi, it uses ``jax.image.resize``'s default antialiasing: a shrink (a 180×320 camera to
+    224²) averages over the source pixels a target pixel covers instead of sampling two of them.
+    """
     batch, in_height, in_width, channels = images.shape
     if (in_height, in_width) == (height, width):
         return images
     ratio = max(in_width / width, in_height / height)
     new_height, new_width = int(in_height / ratio), int(in_width / ratio)
-    resized = jax.image.resize(
-        images, (batch, new_height, new_width, channels), method="bilinear", antialias=False
-    )
+    resized = jax.image.resize(images, (batch, new_height, new_width, channels), method="bilinear")
+    resized = jnp.clip(resized, -1.0, 1.0)
     top = (height - new_height) // 2
     left = (width - new_width) // 2
     pads = ((0, 0), (top, height - new_height - top), (left, width - new_width - left), (0, 0))
@@ -325,21 +332,46 @@ def _run_layers(config, llm_params, start, stop, xs, positions, mask, bias, cond
 
 
 def posemb_sincos(time: jax.Array, width: int, min_period: float, max_period: float) -> jax.Array:
-    """openpi's sine-cosine embedding of scalar times ``[B]`` → ``[B, width]`` (sin half, cos half)."""
+    """openpi's sine-cosine embedding of scalar times ``[B]`` → ``[B, width]`` (sin half, cos half).
+
+    The frequencies are rounded as openpi rounds them (``1 / period · 2 · π``).
+    """
     fraction = jnp.linspace(0.0, 1.0, width // 2)
     period = min_period * (max_period / min_period) ** fraction
-    sinusoid = time.astype(jnp.float32)[:, None] * (2.0 * jnp.pi / period)[None, :]
+    sinusoid = time.astype(jnp.float32)[:, None] * (1.0 / period * 2 * jnp.pi)[None, :]
     return jnp.concatenate([jnp.sin(sinusoid), jnp.cos(sinusoid)], axis=-1)
 
 
+def euler_times(num_steps: int) -> np.ndarray:
+    """The ``num_steps`` times openpi's sampling loop visits, ``[num_steps]`` float32.
+
+    openpi starts at t = 1 and adds ``dt = -1/num_steps`` in float32 after every step (so t drifts
+    by float rounding, e.g. 0.70000005); this reproduces that sequence exactly.
+    """
+    dt = np.float32(-1.0 / num_steps)
+    times, time = [], np.float32(1.0)
+    for _ in range(num_steps):
+        times.append(time)
+        time = np.float32(time + dt)
+    return np.asarray(times, np.float32)
+
+
+def euler_update(x_t: jax.Array, v_t: jax.Array, num_steps: int) -> jax.Array:
+    """openpi's Euler update ``x_t + dt·v_t`` with ``dt = -1/num_steps`` a Python float: the
+    product stays in ``v_t``'s dtype (rounded to bf16 at inference), the sum is in f32."""
+    return x_t + (-1.0 / num_steps) * v_t
+
+
 def _time_condition(config: ModelConfig, params: Mapping, time: jax.Array) -> jax.Array:
-    """pi0.5's adaRMS condition: sincos(t) → time_mlp_in → swish → time_mlp_out → swish."""
-    dtype = _dtype(config)
+    """pi0.5's adaRMS condition: sincos(t) → time_mlp_in → swish → time_mlp_out → swish.
+
+    In float32, as openpi: the embedding is f32 and promotes the (bf16) MLP weights.
+    """
     emb = posemb_sincos(
         time, config.action_expert.width, config.time_min_period, config.time_max_period
     )
-    hidden = jax.nn.swish(_dense(params["time_mlp_in"], emb, dtype))
-    return jax.nn.swish(_dense(params["time_mlp_out"], hidden, dtype))
+    hidden = jax.nn.swish(_dense(params["time_mlp_in"], emb))
+    return jax.nn.swish(_dense(params["time_mlp_out"], hidden))
 
 
 def _embed_prefix(config, params, image_tokens, text_tokens):
@@ -415,11 +447,15 @@ def _prefix_pass(
 
 
 def _suffix_velocity(config, params, segments, offset, x_t, time):
-    """One suffix pass: the action expert on ``x_t`` ``[B, H, A]`` at ``time`` → ``v_t`` fp32."""
+    """One suffix pass: the action expert on ``x_t`` ``[B, H, A]`` at ``time`` → ``v_t``.
+
+    As openpi: ``action_in_proj`` runs in f32 (``x_t`` is f32) and its output is cast to the compute
+    dtype; ``v_t`` comes out of ``action_out_proj`` in the compute dtype (bf16 at inference).
+    """
     dtype = _dtype(config)
     batch, horizon, _ = x_t.shape
     cond = _time_condition(config, params, jnp.broadcast_to(time, (batch,)))
-    hidden = _dense(params["action_in_proj"], x_t, dtype)
+    hidden = _dense(params["action_in_proj"], x_t).astype(dtype)
     positions = offset[:, None] + jnp.arange(horizon, dtype=jnp.int32)[None, :]
     llm_params = params["PaliGemma"]["llm"]
     for seg in segments:
@@ -433,7 +469,7 @@ def _suffix_velocity(config, params, segments, offset, x_t, time):
             cond, None, seg.cache,
         )  # fmt: skip
     _, out = _llm(config).apply({"params": llm_params}, (None, hidden), cond, method=Gemma.final)
-    return _dense(params["action_out_proj"], out, dtype).astype(jnp.float32)
+    return _dense(params["action_out_proj"], out)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "attention_layers", "prune"))
@@ -506,25 +542,27 @@ def sample_actions(
             f"got {prune}"
         )
     layers = _attention_layers(config, attention_layers)
+    shape = (batch, config.action_horizon, config.action_dim)
+    if noise is None:
+        noise = jax.random.normal(key, shape, jnp.float32)
+    elif tuple(noise.shape) != shape:
+        raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
+
     segments, stats, offset, kept = _prefix_pass(
         config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask,
         image_sizes, prune,
     )  # fmt: skip
     attention = jnp.mean(stats[jnp.asarray(layers)], axis=0)
     attention = jnp.where(image_mask, attention, 0.0)
-
-    shape = (batch, config.action_horizon, config.action_dim)
-    if noise is None:
-        noise = jax.random.normal(key, shape, jnp.float32)
-    elif tuple(noise.shape) != shape:
-        raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
     dt = -1.0 / config.num_steps
 
-    def euler_step(step, x_t):
-        time = 1.0 + step * dt
-        return x_t + dt * _suffix_velocity(config, params, segments, offset, x_t, time)
+    def euler_step(_, carry):
+        x_t, time = carry  # the time advances by dt in f32, as openpi's (see `euler_times`)
+        v_t = _suffix_velocity(config, params, segments, offset, x_t, time)
+        return euler_update(x_t, v_t, config.num_steps), time + dt
 
-    actions = jax.lax.fori_loop(0, config.num_steps, euler_step, noise.astype(jnp.float32))
+    start = (noise.astype(jnp.float32), jnp.float32(1.0))
+    actions, _ = jax.lax.fori_loop(0, config.num_steps, euler_step, start)
     if prune is None:
         return actions, attention
     return actions, attention, kept
@@ -573,7 +611,7 @@ def joint_velocity(
     if bias is not None:
         bias = jnp.concatenate([bias, jnp.zeros((batch, horizon), jnp.float32)], axis=1)
     cond = _time_condition(config, params, time)
-    suffix = _dense(params["action_in_proj"], x_t, dtype)
+    suffix = _dense(params["action_in_proj"], x_t).astype(dtype)
     xs, _ = _run_layers(
         config, params["PaliGemma"]["llm"], 0, config.depth, (prefix, suffix), positions,
         attn_mask, bias, cond, None, None,
@@ -581,7 +619,7 @@ def joint_velocity(
     _, out = _llm(config).apply(
         {"params": params["PaliGemma"]["llm"]}, xs, cond, method=Gemma.final
     )
-    return _dense(params["action_out_proj"], out, dtype).astype(jnp.float32)
+    return _dense(params["action_out_proj"], out).astype(jnp.float32)
 
 
 def compute_loss(
