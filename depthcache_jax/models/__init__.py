@@ -12,6 +12,10 @@ Public API (the config is a frozen, hashable dataclass passed as a static argume
     )
     save_params("/tmp/ckpt", params)                  # <dir>/params, restorable by openpi
 
+``encode_images`` and ``sample_actions`` run the fast inference runtime (`models.fast`) unless
+``config.runtime == "reference"`` (the linen modules, openpi's control flow). For deployment,
+lay the weights out once: ``runtime = prepare_params(config, params)`` and pass ``runtime``.
+
 ``models`` never imports the compressor; image tokens may come from anywhere (any static count,
 with a mask and explicit position ids).
 """
@@ -24,6 +28,7 @@ from depthcache_jax.models.checkpoint import (
     save_params,
 )
 from depthcache_jax.models.config import GemmaConfig, ModelConfig, SiglipConfig, get_config
+from depthcache_jax.models.fast import RuntimeParams, prepare_params
 from depthcache_jax.models.normalize import (
     NormStats,
     load_norm_stats,
@@ -38,6 +43,7 @@ from depthcache_jax.models.pi05 import (
     encode_images,
     init_params,
     prefix_positions,
+    random_params,
     sample_actions,
 )
 from depthcache_jax.models.tokenizer import (
@@ -54,6 +60,7 @@ __all__ = [
     "GemmaConfig",
     "ModelConfig",
     "NormStats",
+    "RuntimeParams",
     "SentencePieceTokenizer",
     "SiglipConfig",
     "Tokenizer",
@@ -70,6 +77,8 @@ __all__ = [
     "normalize",
     "pad_to_dim",
     "prefix_positions",
+    "prepare_params",
+    "random_params",
     "sample_actions",
     "save_params",
     "unnormalize",

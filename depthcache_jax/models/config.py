@@ -98,6 +98,17 @@ class ModelConfig:
         patch conv and position embedding always run in float32, as in openpi.
       param_dtype: dtype `init_params` creates parameters in.
       rope_max_wavelength: RoPE base (10000).
+      runtime: ``"fast"`` (default): `encode_images` / `sample_actions` run the unrolled, fused
+        inference runtime of `models.fast` (same parameters, same outputs up to float rounding);
+        ``"reference"``: the linen modules with openpi's scans and loops (tests, comparisons).
+        Training (`compute_loss`) always uses the linen modules.
+      attention_impl: prefix and SigLIP attention in the fast runtime: ``"auto"`` (cuDNN's fused
+        flash attention on a CUDA GPU in bf16 where it compiles for the shapes, else the explicit
+        softmax), ``"xla"`` (always the explicit softmax, as the reference computes it) or
+        ``"cudnn"`` (always cuDNN; fails where unsupported).
+      euler_loop: the fast runtime's Euler loop: ``"unrolled"`` (straight-line code: no device
+        loop, one graph), ``"scan"`` (a ``lax.scan`` over the steps; an order of magnitude less to
+        compile) or ``"auto"`` (unrolled except on the CPU).
     """
 
     name: str = "pi05"
@@ -115,6 +126,9 @@ class ModelConfig:
     dtype: Literal["bfloat16", "float32"] = "bfloat16"
     param_dtype: Literal["float32", "bfloat16"] = "float32"
     rope_max_wavelength: float = 10_000.0
+    runtime: Literal["fast", "reference"] = "fast"
+    attention_impl: Literal["auto", "xla", "cudnn"] = "auto"
+    euler_loop: Literal["auto", "unrolled", "scan"] = "auto"
 
     def __post_init__(self):
         first, second = self.prefix_expert, self.action_expert
@@ -145,6 +159,21 @@ class ModelConfig:
             raise ValueError(f"ModelConfig {self.name!r}: dtype must be bfloat16 or float32")
         if self.num_steps < 1:
             raise ValueError(f"ModelConfig {self.name!r}: num_steps must be >= 1")
+        if self.runtime not in ("fast", "reference"):
+            raise ValueError(
+                f"ModelConfig {self.name!r}: runtime must be 'fast' or 'reference', got "
+                f"{self.runtime!r}"
+            )
+        if self.euler_loop not in ("auto", "unrolled", "scan"):
+            raise ValueError(
+                f"ModelConfig {self.name!r}: euler_loop must be 'auto', 'unrolled' or 'scan', got "
+                f"{self.euler_loop!r}"
+            )
+        if self.attention_impl not in ("auto", "xla", "cudnn"):
+            raise ValueError(
+                f"ModelConfig {self.name!r}: attention_impl must be 'auto', 'xla' or 'cudnn', got "
+                f"{self.attention_impl!r}"
+            )
 
     @property
     def depth(self) -> int:

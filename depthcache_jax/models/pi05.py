@@ -123,6 +123,39 @@ def init_params(config: ModelConfig, key: jax.Array) -> dict:
     return jax.tree.map(lambda p: p.astype(config.param_dtype), params)
 
 
+_RANDOM_POOL = (1 << 24) - 3  # a prime: rows of any width start at different pool offsets
+
+
+@functools.partial(jax.jit, static_argnames=("config", "dtype"))
+def random_params(config: ModelConfig, key: jax.Array, dtype: str | None = None) -> dict:
+    """Random parameters of openpi's tree drawn directly in ``dtype`` on the device (benchmarks).
+
+    Unlike `init_params` nothing is zero (openpi zero-initialises the adaptive norms, which would
+    make a fresh action expert ignore the prefix and hide differences between runtimes), and no
+    float32 copy is made: pi0.5 in bf16 is 6.7 GB. One normal draw of at most 2^24 values is
+    spread over the leaves (consecutive, wrapping around for a larger model), so the call compiles
+    in seconds whatever the tree. Matrices get std ``fan_in^-1/2`` (fan-in read off the
+    second-to-last axis), vectors and small kernels 0.1. ``dtype`` defaults to ``config.dtype``.
+    """
+    dtype = jnp.dtype(config.dtype if dtype is None else dtype)
+    abstract = jax.eval_shape(functools.partial(init_params, config), key)
+    leaves, treedef = jax.tree.flatten(abstract)
+    total = sum(leaf.size for leaf in leaves)
+    pool_size = min(total, _RANDOM_POOL)
+    pool = jax.random.normal(key, (pool_size,), dtype)
+    drawn, offset = [], 0
+    for leaf in leaves:
+        if offset + leaf.size <= pool_size:
+            values = jax.lax.slice(pool, (offset,), (offset + leaf.size,))
+        else:
+            index = (jnp.arange(leaf.size, dtype=jnp.uint32) + np.uint32(offset)) % pool_size
+            values = pool[index]
+        offset = (offset + leaf.size) % pool_size
+        std = 0.1 if leaf.ndim < 2 or leaf.shape[-2] <= 3 else leaf.shape[-2] ** -0.5
+        drawn.append(values.reshape(leaf.shape) * jnp.asarray(std, dtype))
+    return jax.tree.unflatten(treedef, drawn)
+
+
 # ---- images -----------------------------------------------------------------------------------
 
 
@@ -192,8 +225,23 @@ def encode_images(
         raise ValueError(f"images: cameras differ in batch size: {batches}")
     stacked = jnp.concatenate(processed, axis=0)
     check_images(config.vision, stacked)
-    tokens = _vision(config).apply({"params": params["PaliGemma"]["img"]}, stacked)
+    if config.runtime == "fast":
+        from depthcache_jax.models import fast
+
+        tokens = fast.encode(config, fast.prepare(config, params), stacked)
+    else:
+        tokens = _vision(config).apply({"params": _tree(params)["PaliGemma"]["img"]}, stacked)
     return tuple(jnp.split(tokens, len(names), axis=0))
+
+
+def _tree(params):
+    """The openpi tree (the reference runtime cannot read `fast.RuntimeParams`)."""
+    if not isinstance(params, Mapping):
+        raise TypeError(
+            f"params: the reference runtime needs the openpi parameter tree, got "
+            f"{type(params).__name__} (RuntimeParams are for ModelConfig.runtime='fast')"
+        )
+    return params
 
 
 def concat_cameras(
@@ -548,6 +596,16 @@ def sample_actions(
     elif tuple(noise.shape) != shape:
         raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
 
+    if config.runtime == "fast":
+        from depthcache_jax.models import fast
+
+        actions, attention, kept = fast.sample(
+            config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask,
+            noise, image_sizes, layers, prune,
+        )  # fmt: skip
+        return (actions, attention) if prune is None else (actions, attention, kept)
+
+    params = _tree(params)
     segments, stats, offset, kept = _prefix_pass(
         config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask,
         image_sizes, prune,
