@@ -106,9 +106,9 @@ class ModelConfig:
         flash attention on a CUDA GPU in bf16 where it compiles for the shapes, else the explicit
         softmax), ``"xla"`` (always the explicit softmax, as the reference computes it) or
         ``"cudnn"`` (always cuDNN; fails where unsupported).
-      euler_loop: the fast runtime's Euler loop: ``"unrolled"`` (straight-line code: no device
-        loop, one graph), ``"scan"`` (a ``lax.scan`` over the steps; an order of magnitude less to
-        compile) or ``"auto"`` (unrolled except on the CPU).
+      euler_loop: the fast runtime's Euler loop: ``"scan"`` (a ``lax.scan`` over the steps around
+        the unrolled layers), ``"unrolled"`` (straight-line code, one flat graph; pi0.5 compiled
+        12× longer on a CPU) or ``"auto"`` (the default: currently ``"scan"``).
     """
 
     name: str = "pi05"

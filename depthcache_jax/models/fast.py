@@ -10,9 +10,10 @@ bandwidth limit).
 
 This module computes the same functions as straight-line code:
 
-- every loop unrolled in Python (27 SigLIP layers, 18 prefix layers, ``num_steps × 18`` suffix
-  layers), so one ``jit`` is a flat graph that XLA fuses across layers and can launch as a CUDA
-  graph;
+- the layer loops unrolled in Python (27 SigLIP layers, 18 prefix layers, 18 suffix layers per
+  Euler step), so XLA fuses across layers and can launch long runs of kernels as a CUDA graph; the
+  Euler loop is a ``lax.scan`` of ``num_steps`` iterations around that body by default, or
+  unrolled too (``ModelConfig.euler_loop="unrolled"``: one flat graph, 12× the compile time);
 - weights in the layout a GEMM reads (`prepare_params`): one fused ``[W, (N + 2K)·H]`` QKV matrix
   and one ``[W, 2F]`` gate/up matrix per layer, per-layer arrays instead of a stack, matmul weights
   already in the compute dtype; `prepare_params` is exact (reshapes, transposes and casts only);
@@ -427,7 +428,26 @@ def _modulations(config: ModelConfig, params: RuntimeParams, times: np.ndarray):
     return stacked(mod["attn"]), stacked(mod["ffw"]), final
 
 
-def sample(
+@struct.dataclass
+class PrefixCache:
+    """What the Euler steps read of the prefix pass: per layer, read-only.
+
+    Attributes:
+      keys / values: tuples (one per layer) of ``[B, P_l, K, H]`` in the compute dtype, K after
+        RoPE; ``P_l`` is the prefix length that layer saw (shorter after a FastV cut).
+      masks: tuple of ``[B, P_l]`` bool, the valid prefix keys.
+      biases: tuple of ``[B, P_l]`` f32 proportional-attention logit biases, or of None.
+      offset: ``[B]`` int32, the first action token's position id.
+    """
+
+    keys: tuple
+    values: tuple
+    masks: tuple
+    biases: tuple
+    offset: jax.Array
+
+
+def prefix_pass(
     config: ModelConfig,
     params: Any,
     image_tokens: jax.Array,
@@ -435,23 +455,16 @@ def sample(
     image_positions: jax.Array | None,
     text_tokens: jax.Array,
     text_mask: jax.Array,
-    noise: jax.Array,
     image_sizes: jax.Array | None,
     layers: tuple[int, ...],
     prune: Any,
-):
-    """`pi05.sample_actions` on the fast runtime (inputs already checked); same outputs.
+) -> tuple[PrefixCache, jax.Array, jax.Array]:
+    """The prefix expert over ``[image | text]``: ``(cache, attention [B, T_img], kept [B, T_img])``.
 
-    Returns ``(actions [B, H, A] f32, attention [B, T_img] f32, kept [B, T_img] bool)``.
+    ``attention`` is `pi05.sample_actions`'s (the text→image statistic averaged over ``layers``);
+    with ``prune`` (FastV) the layers from ``prune.layer`` on run on the kept tokens only.
     """
-    from depthcache_jax.models.pi05 import (
-        _key_bias,
-        _take,
-        _text_query_weight,
-        euler_times,
-        euler_update,
-        prefix_positions,
-    )
+    from depthcache_jax.models.pi05 import _key_bias, _take, _text_query_weight, prefix_positions
 
     params = prepare(config, params)
     dtype = jnp.dtype(config.dtype)
@@ -494,36 +507,88 @@ def sample(
             stats[layer_index] = image_stat
     attention = jnp.mean(jnp.stack([stats[layer] for layer in layers]), axis=0)
     attention = jnp.where(image_mask, attention, 0.0)
+    cache = PrefixCache(*map(tuple, zip(*caches, strict=True)), offset=offset)
+    return cache, attention, kept
 
-    times = euler_times(config.num_steps)
-    mod_attn, mod_ffw, mod_final = _modulations(config, params, times)
-    horizon = noise.shape[1]
-    suffix_positions = offset[:, None] + jnp.arange(horizon, dtype=jnp.int32)[None, :]
 
-    def euler_step(x_t, mods):
-        step_attn, step_ffw, step_final = mods
-        hidden = _dense(params.heads["action_in_proj"], x_t).astype(dtype)
-        for layer_index, layer in enumerate(params.action_layers):
-            hidden = _suffix_layer(
-                config, layer, step_attn[layer_index], step_ffw[layer_index], hidden,
-                suffix_positions, caches[layer_index],
-            )  # fmt: skip
-        out, _ = _ada_norm(hidden, step_final)
-        v_t = _dense(params.heads["action_out_proj"], out)
-        return euler_update(x_t, v_t, config.num_steps), None
+def modulations(config: ModelConfig, params: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Every Euler step's adaRMS modulations, once per call: ``(attn [S, depth, 3W],
+    ffw [S, depth, 3W], final [S, 3W])`` for the ``S = num_steps`` times of `pi05.euler_times`."""
+    from depthcache_jax.models.pi05 import euler_times
 
+    mod_attn, mod_ffw, mod_final = _modulations(
+        config, prepare(config, params), euler_times(config.num_steps)
+    )
+    return jnp.swapaxes(mod_attn, 0, 1), jnp.swapaxes(mod_ffw, 0, 1), mod_final
+
+
+def euler_step(
+    config: ModelConfig, params: Any, cache: PrefixCache, step_modulations, x_t: jax.Array
+) -> jax.Array:
+    """One Euler step ``x_t + dt·v(x_t, t)``: a suffix pass of the action expert over ``cache``.
+
+    ``step_modulations`` is one step's slice of `modulations` (``[depth, 3W]``, ``[depth, 3W]``,
+    ``[3W]``); it reads only the action expert's matrices and the cache.
+    """
+    from depthcache_jax.models.pi05 import euler_update
+
+    params = prepare(config, params)
+    dtype = jnp.dtype(config.dtype)
+    step_attn, step_ffw, step_final = step_modulations
+    horizon = x_t.shape[1]
+    positions = cache.offset[:, None] + jnp.arange(horizon, dtype=jnp.int32)[None, :]
+    hidden = _dense(params.heads["action_in_proj"], x_t).astype(dtype)
+    for index, layer in enumerate(params.action_layers):
+        layer_cache = (cache.keys[index], cache.values[index], cache.masks[index])
+        hidden = _suffix_layer(
+            config, layer, step_attn[index], step_ffw[index], hidden, positions,
+            layer_cache + (cache.biases[index],),
+        )  # fmt: skip
+    out, _ = _ada_norm(hidden, step_final)
+    v_t = _dense(params.heads["action_out_proj"], out)
+    return euler_update(x_t, v_t, config.num_steps)
+
+
+def sample(
+    config: ModelConfig,
+    params: Any,
+    image_tokens: jax.Array,
+    image_mask: jax.Array,
+    image_positions: jax.Array | None,
+    text_tokens: jax.Array,
+    text_mask: jax.Array,
+    noise: jax.Array,
+    image_sizes: jax.Array | None,
+    layers: tuple[int, ...],
+    prune: Any,
+):
+    """`pi05.sample_actions` on the fast runtime (inputs already checked); same outputs.
+
+    Returns ``(actions [B, H, A] f32, attention [B, T_img] f32, kept [B, T_img] bool)``.
+    """
+    params = prepare(config, params)
+    cache, attention, kept = prefix_pass(
+        config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask,
+        image_sizes, layers, prune,
+    )  # fmt: skip
+    per_step = modulations(config, params)
     x_t = noise.astype(jnp.float32)
-    per_step = (jnp.swapaxes(mod_attn, 0, 1), jnp.swapaxes(mod_ffw, 0, 1), mod_final)
     if _unroll_euler(config):
         for step in range(config.num_steps):
-            x_t, _ = euler_step(x_t, jax.tree.map(lambda m, step=step: m[step], per_step))
+            mods = jax.tree.map(lambda m, step=step: m[step], per_step)
+            x_t = euler_step(config, params, cache, mods, x_t)
     else:
-        x_t, _ = jax.lax.scan(euler_step, x_t, per_step)
+        x_t, _ = jax.lax.scan(
+            lambda x, mods: (euler_step(config, params, cache, mods, x), None), x_t, per_step
+        )
     return x_t, attention, kept
 
 
 def _unroll_euler(config: ModelConfig) -> bool:
-    """Unroll the Euler loop (GPU: no device loop) or scan it (CPU: 10× less to compile)."""
-    if config.euler_loop == "auto":
-        return jax.default_backend() != "cpu"
+    """Whether to unroll the Euler loop (see ``ModelConfig.euler_loop``; "auto" scans it).
+
+    Unrolled, the whole call is one flat graph; scanned, it is one ``while`` of ``num_steps``
+    iterations around an unrolled 18-layer body. pi0.5 unrolled is 5.5× the HLO and compiled 12×
+    longer on a CPU (135 s vs 11 s), which a deployment pays once per bucket.
+    """
     return config.euler_loop == "unrolled"

@@ -21,6 +21,7 @@ from collections.abc import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from depthcache_jax.models.config import ModelConfig
 from depthcache_jax.models.gemma import Block, Gemma
@@ -54,12 +55,13 @@ class FastVPrune:
     keep: int = 256
 
 
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class _Segment:
-    """A contiguous slice of layers and the prefix its K/V cache covers."""
+    """A contiguous slice of layers and the prefix its K/V cache covers (a pytree: benchmarks jit
+    the prefix pass and the Euler step apart)."""
 
-    start: int
-    stop: int
+    start: int = struct.field(pytree_node=False)
+    stop: int = struct.field(pytree_node=False)
     mask: jax.Array  # [B, P_seg] valid prefix keys
     bias: jax.Array | None  # [B, P_seg] proportional-attention logit bias
     cache: tuple[jax.Array, jax.Array]  # ([n, B, P_seg, K, H], same)
