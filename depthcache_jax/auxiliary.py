@@ -15,10 +15,10 @@ machine reads the last predicted action chunk (all H_a steps, so it switches *be
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from depthcache_jax import branch
 from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.matching import merge_rounds
 from depthcache_jax.types import AUX_FULL, AUX_MERGE
@@ -82,5 +82,6 @@ def aux_reduce(
         region = jnp.zeros((num,), jnp.int32)
         return merge_rounds(tokens, identity, region, wanted, cfg.aux_rounds)[0]
 
-    # At batch 1 the Full-View branch costs nothing; under vmap both run and one is selected.
-    return jax.lax.cond(mode == AUX_MERGE, merge, lambda: identity)
+    # On the CPU at batch 1 the Full-View branch costs nothing; on a GPU and under vmap both run
+    # and one is selected (`branch.cond`).
+    return branch.cond(mode == AUX_MERGE, merge, lambda: identity)

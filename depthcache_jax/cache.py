@@ -3,15 +3,15 @@
 One `step` is one model call. The primary view runs the cycle
 warmup (N frames, pass-through) → partition → progressive merge → change detection → (restore a
 region | re-initialize); every auxiliary view follows the two-state machine. Both phases are
-``lax.cond`` branches, so at batch 1 only the live branch runs and under ``vmap`` the result is the
-same select.
+`branch.cond` branches: on the CPU only the live branch runs; on a GPU both run and the result is
+selected (no host round trip), which is also what ``vmap`` does everywhere.
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
+from depthcache_jax import branch
 from depthcache_jax.auxiliary import aux_reduce, aux_transition
 from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.depth import edge_strength, patch_depth
@@ -73,10 +73,6 @@ def init(cfg: DepthCacheConfig) -> CacheState:
     )
 
 
-def _select(condition, on_true: CacheState, on_false: CacheState) -> CacheState:
-    return jax.tree.map(lambda a, b: jnp.where(condition, a, b), on_true, on_false)
-
-
 def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
     """Back to warmup (eq. (4) fired): a fresh cycle that keeps only what outlives a cycle — the
     frame counter, the depth history, the wrist machine and the diagnostics counters."""
@@ -128,8 +124,8 @@ def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
             init_valid=steady,
         )
 
-    # Protection and K-Means run only on the N-th frame (at batch 1; under vmap both branches run).
-    return jax.lax.cond(waiting.warmup_count >= cfg.warmup_frames, initialize, lambda s: s, waiting)
+    # Protection and K-Means run only on the N-th frame on the CPU at batch 1 (see `branch.cond`).
+    return branch.cond(waiting.warmup_count >= cfg.warmup_frames, initialize, lambda s: s, waiting)
 
 
 def _merging_step(cfg, state: CacheState, signals) -> CacheState:
@@ -163,7 +159,7 @@ def _merging_step(cfg, state: CacheState, signals) -> CacheState:
         depth, steady, state.init_depth, state.init_valid, state.attention_protected
     )
     fire = (score > cfg.reinit_threshold) & ~carrying
-    return _select(fire, _restart_warmup(cfg, stepped), stepped)
+    return branch.select_tree(fire, _restart_warmup(cfg, stepped), stepped)
 
 
 def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduced, CacheState]:
@@ -207,7 +203,7 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
     carrying = jnp.asarray(frame.carrying, bool)
     state = state.replace(depth_history=history, history_valid=history_valid, history_head=head)
     signals = (attention, depth, known, steady, edge, moving, tokens, carrying)
-    state = jax.lax.cond(
+    state = branch.cond(
         state.phase == WARMUP,
         lambda s: _warmup_step(cfg, s, signals),
         lambda s: _merging_step(cfg, s, signals),

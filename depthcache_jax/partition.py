@@ -49,7 +49,9 @@ def kmeans_1d(
         sizes = jax.ops.segment_sum(weights, labels, num_clusters)
         return jnp.where(sizes > 0, sums / jnp.maximum(sizes, 1.0), centroids)
 
-    centroids = jax.lax.fori_loop(0, iters, lloyd, centroids)
+    # A fixed, small number of iterations: unrolled, so a GPU runs no device loop.
+    for iteration in range(iters):
+        centroids = lloyd(iteration, centroids)
     labels = jnp.where(mask, assign(centroids), 0)
     return labels, centroids
 
