@@ -3,17 +3,19 @@
 Batch 1: the median ms per step over a whole synthetic episode (default 60 steps, so warmup,
 progressive merging, an eq. (3) restore and eq. (4) re-initializations are all in it), with
 ``block_until_ready`` after every step and compilation excluded (AOT ``lower().compile()``).
-Batches (default 1, 8, 32, 128) under ``jax.vmap``: robot b at step t sees episode frame
+Batches (default 1 and 64) under ``jax.vmap``: robot b at step t sees episode frame
 ``(t + 7 b) mod T``, so the robots are at different phases of the cycle (as unsynchronised robots
 are; under vmap both ``lax.cond`` branches run anyway); median ms per batched step over
 ``--batch-steps`` steps.
 
-Writes ``experiments/results/bench_step_<device>.{json,md}`` with the command, git commit, device,
-date and jax version. Runs unchanged on GPU.
+Writes ``experiments/results/bench_step_<device>[_small].{json,md}`` with the command, git commit,
+device, date and jax version. Runs unchanged on GPU. Targets (issue 11, reported, not tested): on a
+GPU ≤ 0.2 ms per step at batch 1 and ≤ 20 µs per robot under vmap at batch 64.
 
 Usage:
   python experiments/bench_step.py                      # CPU (default)
   JAX_PLATFORMS=cuda python experiments/bench_step.py   # GPU
+  python experiments/bench_step.py --small              # smoke: 4x4 grid, 8-wide tokens, seconds
 """
 
 from __future__ import annotations
@@ -32,9 +34,10 @@ import numpy as np
 from common import git_commit
 
 from depthcache_jax import DepthCacheConfig, init, step
+from depthcache_jax.config import pi05_views
 from depthcache_jax.synthetic import make_episode
 
-TARGETS = {"cpu_ms_batch1": 10.0, "gpu_ms_batch1": 0.2}
+TARGETS = {"cpu_ms_batch1": 10.0, "gpu_ms_batch1": 0.2, "gpu_us_per_robot_batch64": 20.0}
 
 
 def _stats(millis) -> dict:
@@ -51,7 +54,9 @@ def _stats(millis) -> dict:
 
 def bench_single(cfg, frames, num_steps):
     """Batch 1 over the episode; returns per-step ms and the token counts."""
+    start = time.perf_counter()
     compiled = jax.jit(step, static_argnums=0).lower(cfg, init(cfg), _frame_at(frames, 0)).compile()
+    compile_s = time.perf_counter() - start
     state = init(cfg)
     millis, counts, phases = [], [], []
     for t in range(num_steps):
@@ -62,7 +67,7 @@ def bench_single(cfg, frames, num_steps):
         millis.append((time.perf_counter() - start) * 1e3)
         counts.append(int(reduced.num_tokens))
         phases.append(int(state.phase))
-    return millis, counts, phases, int(state.restore_count), int(state.reinit_count)
+    return millis, counts, phases, int(state.restore_count), int(state.reinit_count), compile_s
 
 
 def _frame_at(frames, index):
@@ -77,7 +82,9 @@ def bench_batch(cfg, frames, batch, num_steps):
     offsets = 7 * np.arange(batch)
     gather = jax.jit(lambda idx: jax.tree.map(lambda leaf: leaf[idx], frames))
     first = gather(jnp.asarray(offsets % length))
+    start = time.perf_counter()
     compiled = batched_step.lower(cfg, states, first).compile()
+    compile_s = time.perf_counter() - start
     millis = []
     for t in range(num_steps):
         frame = jax.block_until_ready(gather(jnp.asarray((t + offsets) % length)))
@@ -85,32 +92,34 @@ def bench_batch(cfg, frames, batch, num_steps):
         reduced, states = compiled(states, frame)
         jax.block_until_ready((reduced, states))
         millis.append((time.perf_counter() - start) * 1e3)
-    return millis
+    return millis, compile_s
 
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=60, help="episode length at batch 1 (>= 60)")
-    parser.add_argument("--batches", default="1,8,32,128", help="comma-separated batch sizes")
+    parser.add_argument("--batches", default="1,64", help="comma-separated batch sizes")
     parser.add_argument("--batch-steps", type=int, default=20, help="timed steps per batch size")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    parser.add_argument("--small", action="store_true", help="4x4 grid, 8-wide tokens (smoke)")
     args = parser.parse_args(argv)
 
-    cfg = DepthCacheConfig()
+    cfg = DepthCacheConfig(views=pi05_views(32, 4, 8)) if args.small else DepthCacheConfig()
     device = jax.devices()[0]
     kind = device.device_kind
-    tag = re.sub(r"[^a-z0-9]+", "_", kind.lower()).strip("_")
+    tag = re.sub(r"[^a-z0-9]+", "_", kind.lower()).strip("_") + ("_small" if args.small else "")
     print(f"device: {kind} ({device.platform}), jax {jax.__version__}", flush=True)
     frames = jax.block_until_ready(make_episode(cfg, jax.random.key(args.seed), args.steps))
 
-    millis, counts, phases, restores, reinits = bench_single(cfg, frames, args.steps)
+    millis, counts, phases, restores, reinits, compile_s = bench_single(cfg, frames, args.steps)
     single = _stats(millis)
     merging = [m for m, p in zip(millis, phases, strict=True) if p == 1]
     warmup = [m for m, p in zip(millis, phases, strict=True) if p == 0]
     single.update(
         {
             "steps": args.steps,
+            "compile_s": compile_s,
             "median_ms_merging_phase": float(np.median(merging)) if merging else None,
             "median_ms_warmup_phase": float(np.median(warmup)) if warmup else None,
             "restores": restores,
@@ -130,12 +139,20 @@ def main(argv=None) -> dict:
 
     batches = []
     for batch in [int(b) for b in args.batches.split(",") if b]:
-        stats = _stats(bench_batch(cfg, frames, batch, args.batch_steps))
-        stats.update({"batch": batch, "ms_per_robot": stats["median_ms"] / batch})
+        millis, compile_s = bench_batch(cfg, frames, batch, args.batch_steps)
+        stats = _stats(millis)
+        stats.update(
+            {
+                "batch": batch,
+                "ms_per_robot": stats["median_ms"] / batch,
+                "us_per_robot": 1e3 * stats["median_ms"] / batch,
+                "compile_s": compile_s,
+            }
+        )
         batches.append(stats)
         print(
             f"vmap batch {batch:4d}: median {stats['median_ms']:.3f} ms/step, "
-            f"{stats['ms_per_robot']:.4f} ms/robot",
+            f"{stats['us_per_robot']:.1f} us/robot",
             flush=True,
         )
     base = batches[0]["median_ms"] / batches[0]["batch"] if batches else None
@@ -191,12 +208,13 @@ def _markdown(result: dict) -> str:
         "",
         "## Batch 1 (jit, block_until_ready every step, compile excluded)",
         "",
-        "| steps | median ms | p10 | p90 | warmup median | merging median | restores | re-inits | ρ |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| steps | median ms | p10 | p90 | warmup median | merging median | restores | re-inits | ρ "
+        "| compile s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         f"| {single['steps']} | {single['median_ms']:.3f} | {single['p10_ms']:.3f} | "
         f"{single['p90_ms']:.3f} | {_fmt(single['median_ms_warmup_phase'])} | "
         f"{_fmt(single['median_ms_merging_phase'])} | {single['restores']} | {single['reinits']} | "
-        f"{single['retention_rho']:.3f} |",
+        f"{single['retention_rho']:.3f} | {_fmt(single.get('compile_s'))} |",
         "",
         f"Target (not a test): ≤ {target} ms/step at batch 1 on this platform "
         f"({'met' if single['median_ms'] <= target else 'NOT met'}). "
@@ -204,15 +222,24 @@ def _markdown(result: dict) -> str:
         "",
         "## vmap over robots (staggered phases)",
         "",
-        "| batch | median ms/step | ms/robot | vs linear from the smallest batch |",
-        "|---|---|---|---|",
+        "| batch | median ms/step | µs/robot | vs linear from the smallest batch | compile s |",
+        "|---|---|---|---|---|",
     ]
     for stats in result["vmap"]:
         lines.append(
-            f"| {stats['batch']} | {stats['median_ms']:.3f} | {stats['ms_per_robot']:.4f} | "
-            f"{_fmt(stats['vs_linear'])} |"
+            f"| {stats['batch']} | {stats['median_ms']:.3f} | {stats['us_per_robot']:.1f} | "
+            f"{_fmt(stats['vs_linear'])} | {_fmt(stats.get('compile_s'))} |"
         )
-    lines += ["", "Target: near-linear in batch (vs linear ≈ 1 or below).", ""]
+    lines += ["", "Target: near-linear in batch (vs linear ≈ 1 or below)."]
+    at64 = [stats for stats in result["vmap"] if stats["batch"] == 64]
+    if result["platform"] == "gpu" and at64:
+        us = at64[0]["us_per_robot"]
+        target = TARGETS["gpu_us_per_robot_batch64"]
+        lines.append(
+            f"GPU target ≤ {target:.0f} µs per robot at batch 64: {us:.1f} µs "
+            f"({'met' if us <= target else 'NOT met'})."
+        )
+    lines.append("")
     return "\n".join(lines)
 
 
