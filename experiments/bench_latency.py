@@ -1,41 +1,63 @@
-"""End-to-end latency of the pi0.5 closed loop with each compressor, side by side in one run.
+"""End to end, side by side in one run: openpi's layout, the lean layout and every compressor.
 
-Every compressor runs the same MJX episode seeds through the bucketed deployment loop
-(`depthcache_jax.deploy.run_deployment`): render both cameras → SigLIP → compressor → compact to
-the smallest bucket ≥ the valid count → `sample_actions` (10 Euler steps) → MJX. The model is the
-full pi0.5 (3.35B) with random weights in bf16 (timings do not depend on the weights), batch 1,
-on openpi's *lean* layout — two cameras (the masked right wrist dropped) and only the valid prompt
-tokens — so the baseline is already the well-compiled, output-preserving one; openpi's fixed
-768 + 200 layout is slower still (see bench_model).
+The pi0.5 closed loop on the MJX tabletop task through the bucketed deployment loop's pieces
+(`depthcache_jax.deploy`: ``observe`` = render both cameras + SigLIP, ``compress``, the host read
+of the token count, ``select_bucket``, ``act_compact`` = compact into the bucket + `sample_actions`,
+``finish`` = MJX + book-keeping; the step mirrors `deploy.deploy_step` with one timer per piece).
+pi0.5-sized random weights in bf16 (`models.random_params`; latency does not depend on the
+weights), batch 1, horizon 10 (pi05_libero), 5 of 10 actions executed per call. Rows:
 
-Reported per compressor: image tokens per call (mean), retention ρ, and the medians of the model
-call (compact + sample_actions), the compressor step, the host read of the count, and the whole
-control step; speedup = identity's model+compressor time / this compressor's. Calls that compile
-(the first call and the first call of each new bucket) are excluded from the medians.
+- ``openpi``: openpi's fixed layout on the reference runtime (the linen modules with openpi's
+  scans): 3 × 256 image slots with the right wrist a zero image encoded and masked (as openpi's
+  LIBERO client sends it), 200 text slots, openpi's cumsum positions, no bucketing;
+- ``lean``: the identity compressor on the fast runtime (`models.fast`, weights laid out once by
+  `prepare_params`): two cameras, only the prompt's valid text tokens;
+- every compressor (``depthcache``, ``fastv``, ``tome_uniform``, ``random``, ``pool2x2``) on the
+  fast runtime at its own default retention ρ.
+
+With random weights the model's actions are noise, the arm jitters and DepthCache's eq. (4)
+re-initializes every few calls (it treats the motion as the target moving), so by default the
+executed actions come from the task's scripted expert (``--driver expert``): the scene then moves
+as under a competent policy, while the model still runs every call on the compressor's tokens, its
+attention feeds the compressor and its timings are what is reported. ``--driver model`` executes
+the model's own (random) actions.
+
+Per row: image tokens per call, ρ, medians (over calls that compiled nothing) of the compressor
+step, the host read, the model call and the whole control step (render + encode + compressor +
+read + model + MJX); policy = compressor + read + model; speedup = a baseline's policy time / the
+row's, over both baselines. The Amdahl bound is the speedup a free compressor at the row's ρ would
+give on the fast runtime: baseline policy / (a + b·ρN), with ``a + b·tokens`` the fast model call
+fitted over the buckets measured in this run; achieved fraction = speedup / bound.
 
 Run (GPU machine)::
 
-    python experiments/bench_latency.py --compressors identity,depthcache,fastv --calls 32
+    JAX_PLATFORMS=cuda python experiments/bench_latency.py --calls 24 --budget-s 240
 
 CPU smoke run (tiny model, 32² renders)::
 
     python experiments/bench_latency.py --small
 
-Writes ``experiments/results/bench_latency_<device>.{json,md}`` (command, commit, device, date).
+Writes ``bench_latency_<device>[_small].{json,md}`` under ``--out`` (command, commit, device, date),
+rewritten after every row.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import json
 import pathlib
+import re
 import sys
+import time
 
 from depthcache_jax import xla_flags  # noqa: E402
 
 xla_flags.configure()  # before any JAX computation
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -43,97 +65,293 @@ sys.path.insert(0, str(ROOT))
 
 from common import provenance  # noqa: E402
 
-from depthcache_jax import deploy, models, rollout  # noqa: E402
+from depthcache_jax import compressors, deploy, models, rollout, sim  # noqa: E402
+from depthcache_jax.compact import make_buckets, select_bucket  # noqa: E402
+
+COMPRESSORS = ("depthcache", "fastv", "tome_uniform", "random", "pool2x2")
 
 
-def compile_free_median(values, buckets) -> float:
-    """Median over calls that did not compile: not the first, not the first of a new bucket."""
-    seen, keep = set(), []
-    for index, (value, bucket) in enumerate(zip(values, buckets, strict=True)):
-        if index > 0 and bucket in seen:
-            keep.append(value)
-        seen.add(bucket)
-    return float(np.median(keep)) if keep else float("nan")
+@dataclasses.dataclass
+class Row:
+    """One row's loop config, weights and model-call function."""
+
+    name: str
+    cfg: rollout.LoopConfig
+    weights: object
+    text: tuple
+    act: object  # (loop, reduced, bucket) -> (chunk, attention, kept, used)
+    bucketed: bool = True
+    slots: int | None = None  # image slots the model runs on when not bucketed
+
+
+# ---- openpi's fixed layout ----------------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _openpi_act(cfg, model3, params, text, reduced, zero_camera, key):
+    """openpi's model call: the two real cameras' 512 tokens + a masked zero camera's 256 (encoded,
+    as openpi encodes every camera), 200 text slots, cumsum positions, the reference runtime."""
+    extra = models.encode_images(model3, params, {model3.cameras[2]: zero_camera})[0]
+    tokens = jnp.concatenate([reduced.tokens[None].astype(extra.dtype), extra], axis=1)
+    mask = jnp.concatenate([reduced.mask[None], jnp.zeros(extra.shape[:2], bool)], axis=1)
+    text_tokens, text_mask = text
+    actions, attention = models.sample_actions(
+        model3, params, tokens, mask, None, text_tokens[None], text_mask[None], key
+    )
+    num = cfg.num_tokens
+    chunk = actions[0, :, : rollout.SIM_ACTION_DIM].astype(jnp.float32)
+    return chunk, attention[0, :num], reduced.mask, reduced.mask.sum().astype(jnp.int32)
+
+
+# ---- the loop -----------------------------------------------------------------------------------
+
+
+def control_step(row: Row, loop, buckets, driver_fn, stats: dict):
+    """One model call, `deploy.deploy_step`'s pieces with a timer each; returns the next loop."""
+    compiles = deploy.BACKEND_COMPILES["count"]
+    start = time.perf_counter()
+    frame, _, carrying = jax.block_until_ready(deploy.observe(row.cfg, row.weights, loop))
+    observed = time.perf_counter()
+    reduced, state = jax.block_until_ready(deploy.compress(row.cfg, loop.compressor, frame))
+    compressed = time.perf_counter()
+    count = int(reduced.num_tokens)  # the one host sync the bucket choice needs
+    read = time.perf_counter()
+    bucket = select_bucket(count, buckets) if row.bucketed else row.cfg.num_tokens
+    chunk, attention, kept, used = jax.block_until_ready(row.act(loop, reduced, bucket))
+    acted = time.perf_counter()
+    if driver_fn is not None:  # execute the expert's chunk (not timed: a stand-in policy)
+        chunk = jax.block_until_ready(driver_fn(loop.env))
+    physics_start = time.perf_counter()
+    loop, record = jax.block_until_ready(
+        deploy.finish(row.cfg, loop, state, chunk, attention, kept, used, carrying)
+    )
+    done = time.perf_counter()
+    ms = lambda a, b: (b - a) * 1e3
+    for key, value in (
+        ("observe_ms", ms(start, observed)),
+        ("compress_ms", ms(observed, compressed)),
+        ("read_ms", ms(compressed, read)),
+        ("model_ms", ms(read, acted)),
+        ("physics_ms", ms(physics_start, done)),
+        ("call_ms", ms(start, acted) + ms(physics_start, done)),
+    ):
+        stats.setdefault(key, []).append(value)
+    stats.setdefault("counts", []).append(int(used))
+    stats.setdefault("buckets", []).append(bucket)
+    stats.setdefault("slots", []).append(bucket if row.bucketed else row.slots)
+    stats.setdefault("compiled", []).append(deploy.BACKEND_COMPILES["count"] - compiles)
+    return loop
+
+
+def run_row(row: Row, calls: int, buckets, driver_fn, seed: int) -> dict:
+    stats: dict = {}
+    start = time.perf_counter()
+    compile_s = deploy.BACKEND_COMPILES["seconds"]
+    loop = deploy._init_loop(row.cfg, jax.random.key(seed))
+    for _ in range(calls):
+        loop = control_step(row, loop, buckets, driver_fn, stats)
+    clean = [i for i, c in enumerate(stats["compiled"]) if c == 0]
+    med = lambda key: float(np.median([stats[key][i] for i in clean])) if clean else float("nan")
+    result = {
+        "row": row.name,
+        "runtime": row.cfg.model.runtime,
+        "tokens_mean": float(np.mean(stats["counts"])),
+        "slots_mean": float(np.mean(stats["slots"])),
+        "retention": float(np.mean(stats["counts"])) / row.cfg.num_tokens,
+        "buckets": sorted(set(stats["buckets"])),
+        "calls": calls,
+        "clean_calls": len(clean),
+        **{
+            key: med(key)
+            for key in ("observe_ms", "compress_ms", "read_ms", "model_ms", "physics_ms", "call_ms")
+        },
+        "row_s": time.perf_counter() - start,
+        "compile_s": deploy.BACKEND_COMPILES["seconds"] - compile_s,
+        "per_call_counts": stats["counts"],
+        "per_call_buckets": stats["buckets"],
+        "per_call_model_ms": stats["model_ms"],
+        "per_call_compiled": stats["compiled"],
+    }
+    result["policy_ms"] = result["compress_ms"] + result["read_ms"] + result["model_ms"]
+    return result
+
+
+def fit_model_time(rows: list[dict]) -> tuple[float, float, dict]:
+    """``model_ms ≈ a + b·bucket`` over the fast bucketed rows' non-compiling calls."""
+    per_bucket: dict[int, list[float]] = {}
+    for row in rows:
+        if row["runtime"] != "fast" or row["row"] == "fastv":
+            continue
+        for bucket, value, compiled in zip(
+            row["per_call_buckets"], row["per_call_model_ms"], row["per_call_compiled"], strict=True
+        ):
+            if not compiled:
+                per_bucket.setdefault(bucket, []).append(value)
+    medians = {bucket: float(np.median(v)) for bucket, v in sorted(per_bucket.items())}
+    if len(medians) < 2:
+        return float("nan"), float("nan"), medians
+    sizes = np.array(list(medians), float)
+    values = np.array(list(medians.values()))
+    slope, intercept = np.polyfit(sizes, values, 1)
+    return float(intercept), float(slope), medians
+
+
+def summarize(rows: list[dict], num_tokens: int) -> dict:
+    intercept, slope, medians = fit_model_time(rows)
+    base = {r["row"]: r["policy_ms"] for r in rows if r["row"] in ("openpi", "lean")}
+    base_call = {r["row"]: r["call_ms"] for r in rows if r["row"] in ("openpi", "lean")}
+    for row in rows:
+        for name in ("lean", "openpi"):
+            row[f"speedup_vs_{name}"] = base.get(name, float("nan")) / row["policy_ms"]
+            row[f"call_speedup_vs_{name}"] = base_call.get(name, float("nan")) / row["call_ms"]
+            ideal = intercept + slope * row["retention"] * num_tokens
+            row[f"amdahl_vs_{name}"] = base.get(name, float("nan")) / ideal
+            row[f"achieved_vs_{name}"] = row[f"speedup_vs_{name}"] / row[f"amdahl_vs_{name}"]
+    return {
+        "fit_intercept_ms": intercept,
+        "fit_ms_per_token": slope,
+        "model_ms_per_bucket": medians,
+    }
+
+
+def markdown(info: dict) -> str:
+    rows, fit = info["rows"], info["fit"]
+    lines = [
+        f"# End to end, side by side: {info['model']}, {info['task']}, batch 1, driver {info['driver']}",
+        "",
+        *(f"- {k}: `{v}`" for k, v in info["provenance"].items()),
+        f"- {info['calls']} model calls per row; medians over the calls that compiled nothing (ms)",
+        "- policy = compressor + host read + model; call = the whole control step (render + SigLIP, "
+        "compressor, read, model, MJX); speedup = baseline policy / row policy",
+        f"- Amdahl bound: baseline policy / (a + b·ρN), the fast model call fitted over this run's "
+        f"buckets: a = {fit['fit_intercept_ms']:.2f} ms, b = {fit['fit_ms_per_token'] * 1e3:.2f} µs "
+        f"per image token ({', '.join(f'{k}: {v:.2f}' for k, v in fit['model_ms_per_bucket'].items())})",
+        "",
+        "| row | runtime | tokens/call | image slots | ρ | buckets | compressor | read | model | policy "
+        "| call | vs lean | vs openpi | Amdahl vs lean | achieved | Amdahl vs openpi | achieved "
+        "| call vs lean |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['row']} | {r['runtime']} | {r['tokens_mean']:.0f} | {r['slots_mean']:.0f} | "
+            f"{r['retention']:.2f} | "
+            f"{r['buckets']} | {r['compress_ms']:.2f} | {r['read_ms']:.2f} | {r['model_ms']:.2f} | "
+            f"{r['policy_ms']:.2f} | {r['call_ms']:.2f} | {r['speedup_vs_lean']:.2f}× | "
+            f"{r['speedup_vs_openpi']:.2f}× | {r['amdahl_vs_lean']:.2f}× | "
+            f"{r['achieved_vs_lean']:.0%} | {r['amdahl_vs_openpi']:.2f}× | "
+            f"{r['achieved_vs_openpi']:.0%} | {r['call_speedup_vs_lean']:.2f}× |"
+        )
+    lines.append("")
+    lines.append(
+        "Row costs: "
+        + ", ".join(f"{r['row']} {r['row_s']:.0f} s (compile {r['compile_s']:.0f} s)" for r in rows)
+    )
+    depthcache = [r for r in rows if r["row"] == "depthcache"]
+    if depthcache and "gpu" in info["provenance"]["device"] and info["model"] == "pi05":
+        r = depthcache[0]
+        lines += [
+            "",
+            "Targets (issue 11): DepthCache ≥ 1.25× over lean "
+            f"({r['speedup_vs_lean']:.2f}×), ≥ 2× over openpi ({r['speedup_vs_openpi']:.2f}×), "
+            f"≥ 90% of its Amdahl bound ({r['achieved_vs_lean']:.0%} vs lean).",
+        ]
+    if info["not_run"]:
+        lines += ["", "Not run: " + ", ".join(info["not_run"])]
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--compressors", default="identity,depthcache,fastv")
+    parser.add_argument("--compressors", default=",".join(COMPRESSORS))
     parser.add_argument("--task", default="pick_place")
-    parser.add_argument("--calls", type=int, default=32, help="model calls per compressor")
-    parser.add_argument("--text-len", type=int, default=32, help="lean text slots")
+    parser.add_argument("--calls", type=int, default=24, help="model calls per row")
+    parser.add_argument("--driver", choices=("expert", "model"), default="expert")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--budget-s", type=float, default=1e9, help="start no row after this")
     parser.add_argument("--small", action="store_true", help="tiny model, 32² renders (CPU)")
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
+    started = time.perf_counter()
 
+    model = models.get_config("tiny") if args.small else models.get_config("pi05_libero")
+    model = model.replace(dtype="bfloat16")
     if args.small:
-        model = models.get_config("tiny")
-        args.calls = min(args.calls, 8)
-    else:
-        model = models.get_config("pi05_libero")
-    # Lean layout: the two real cameras and only the prompt's slots.
-    model = model.replace(cameras=model.cameras[:2], max_token_len=args.text_len)
-    params = models.init_params(model, jax.random.key(args.seed))
-    if not args.small:
-        params = jax.tree.map(lambda x: x.astype(jax.numpy.bfloat16), params)
-    rows = []
-    for name in args.compressors.split(","):
-        cfg = rollout.make_loop_config(args.task, model, name, num_calls=args.calls)
-        text = rollout.instruction_tokens(cfg)
-        records, stats = deploy.run_deployment(
-            cfg, params, text, jax.random.key(args.seed), num_calls=args.calls
-        )
-        med = lambda values: compile_free_median(values, stats.buckets)  # noqa: B023
-        model_ms, compress_ms = med(stats.model_ms), med(stats.compress_ms)
-        rows.append(
-            {
-                "compressor": name,
-                "tokens_mean": float(np.mean(stats.counts)),
-                "retention": float(np.mean(stats.counts)) / cfg.num_tokens,
-                "buckets": sorted(set(stats.buckets)),
-                "model_ms": model_ms,
-                "compress_ms": compress_ms,
-                "read_ms": med(stats.read_ms),
-                "observe_ms": med(stats.observe_ms),
-                "call_ms": med(stats.total_ms),
-                "policy_ms": model_ms + compress_ms,
-                "padding_waste": stats.padding_waste(),
-                "model_compiles": stats.summary()["model_compiles"],
-            }
-        )
-        print(json.dumps(rows[-1]))
-    base = next((r["policy_ms"] for r in rows if r["compressor"] == "identity"), None)
-    for row in rows:
-        row["speedup"] = base / row["policy_ms"] if base else float("nan")
+        args.calls = min(args.calls, 6)
+    params = jax.block_until_ready(models.random_params(model, jax.random.key(args.seed)))
+    task = sim.make(args.task, resolution=32 if args.small else model.vision.image_size)
+    # Lean layout: the two real cameras and only the prompt's valid tokens.
+    probe = rollout.make_loop_config(task, model.replace(cameras=model.cameras[:2]), "identity")
+    valid = int(np.asarray(rollout.instruction_tokens(probe)[1]).sum())
+    lean = model.replace(cameras=model.cameras[:2], max_token_len=valid, runtime="fast")
+    runtime_params = jax.block_until_ready(models.prepare_params(lean, params))
+    openpi2 = lean.replace(
+        max_token_len=model.max_token_len if not args.small else 48, runtime="reference"
+    )
+    openpi3 = model.replace(max_token_len=openpi2.max_token_len, runtime="reference")
+    driver_fn = None
+    if args.driver == "expert":
+        expert = sim.expert(args.task, horizon=model.action_horizon)
+        driver_fn = jax.jit(lambda env: expert(env, jax.random.key(0)))
+    size = model.vision.image_size
+    zero_camera = jnp.zeros((1, size, size, 3), jnp.uint8)
 
-    info = {"provenance": provenance(), "model": model.name, "calls": args.calls, "rows": rows}
+    def fast_row(name):
+        compressor = compressors.get(name)
+        if name == "fastv" and lean.depth <= compressor.config.prune_layer:  # the tiny model
+            compressor = compressors.get(name, prune_layer=lean.depth - 1)
+        cfg = rollout.make_loop_config(task, lean, compressor, num_calls=args.calls)
+        text = rollout.instruction_tokens(cfg)
+        act = lambda loop, reduced, bucket: deploy.act_compact(
+            cfg, runtime_params, text, reduced, bucket, deploy.sampling_key(loop)
+        )
+        return Row(name, cfg, runtime_params, text, act)
+
+    def openpi_row():
+        cfg = rollout.make_loop_config(task, openpi2, "identity", num_calls=args.calls)
+        text = rollout.instruction_tokens(cfg)
+        act = lambda loop, reduced, bucket: _openpi_act(
+            cfg, openpi3, params, text, reduced, zero_camera, deploy.sampling_key(loop)
+        )
+        slots = len(openpi3.cameras) * openpi3.tokens_per_camera
+        return Row("openpi", cfg, params, text, act, bucketed=False, slots=slots)
+
+    names = [name for name in args.compressors.split(",") if name]
+    plan = [("lean", lambda: fast_row("identity")), ("openpi", openpi_row)]
+    plan += [(name, functools.partial(fast_row, name)) for name in names]
+    num_tokens = probe.num_tokens
+    buckets = make_buckets(num_tokens)
+    device = jax.devices()[0]
+    slug = (
+        "cpu"
+        if device.platform == "cpu"
+        else re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
+    )
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    device = "cpu" if jax.devices()[0].platform == "cpu" else "gpu"
-    stem = out / f"bench_latency_{device}{'_small' if args.small else ''}"
-    stem.with_suffix(".json").write_text(json.dumps(info, indent=2))
-    lines = [
-        f"# End-to-end latency, {model.name} lean layout, {args.task}, batch 1",
-        "",
-        *(f"- {k}: `{v}`" for k, v in info["provenance"].items()),
-        "",
-        "Medians over non-compiling calls (ms). policy = compressor + compact + sample_actions;",
-        "speedup = identity's policy time / this one's. call = the whole control step (render,",
-        "encode, compress, model, MJX).",
-        "",
-        "| compressor | tokens/call | ρ | buckets | compressor | model | policy | call | speedup | padding |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['compressor']} | {r['tokens_mean']:.0f} | {r['retention']:.2f} | "
-            f"{r['buckets']} | {r['compress_ms']:.2f} | {r['model_ms']:.1f} | "
-            f"{r['policy_ms']:.1f} | {r['call_ms']:.1f} | {r['speedup']:.2f}× | "
-            f"{r['padding_waste']:.2f} |"
-        )
-    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    stem = out / f"bench_latency_{slug}{'_small' if args.small else ''}"
+    info = {
+        "provenance": provenance(), "model": model.name, "task": args.task, "driver": args.driver,
+        "calls": args.calls, "lean_text_tokens": valid, "buckets": list(buckets), "rows": [],
+        "fit": {}, "not_run": [],
+        "setup_s": time.perf_counter() - started,
+    }  # fmt: skip
+    for label, make in plan:
+        if time.perf_counter() - started > args.budget_s:
+            info["not_run"].append(label)
+            print(f"[budget] skipped {label}", flush=True)
+            continue
+        print(f"[{time.perf_counter() - started:6.1f}s] row {label}", flush=True)
+        row = make()
+        result = run_row(row, args.calls, buckets, driver_fn, args.seed)
+        result["row"] = label
+        info["rows"].append(result)
+        info["fit"] = summarize(info["rows"], num_tokens)
+        brief = {k: v for k, v in result.items() if not k.startswith("per_call")}
+        print(json.dumps(brief), flush=True)
+        stem.with_suffix(".json").write_text(json.dumps(info, indent=2))
+        stem.with_suffix(".md").write_text(markdown(info))
+    print(markdown(info))
 
 
 if __name__ == "__main__":

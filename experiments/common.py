@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import os
 import pathlib
 import subprocess
 import sys
@@ -13,7 +14,13 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def git_commit(*paths: str) -> str:
-    """``HEAD``'s hash, with ``+dirty`` if ``paths`` (default: the whole tree) have changes."""
+    """``HEAD``'s hash, with ``+dirty`` if ``paths`` (default: the whole tree) have changes.
+
+    ``$DEPTHCACHE_COMMIT`` overrides it: the GPU machine receives a copy of the tree without
+    ``.git``, so its runs are told the commit they were sent from (``<hash>+wt``).
+    """
+    if os.environ.get("DEPTHCACHE_COMMIT"):
+        return os.environ["DEPTHCACHE_COMMIT"]
     try:
         run = lambda *args: subprocess.run(
             ["git", *args], cwd=ROOT, capture_output=True, text=True, check=True
