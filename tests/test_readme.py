@@ -11,6 +11,12 @@ documented here:
   ``rollout.make_loop_config`` are patched, not the README's text. `tests/test_rollout.py` checks
   the same functions' results.
 
+* "Serve an openpi checkpoint with DepthCache" is the robot's side: it runs in the environment of
+  the published openpi-client (``.venv-client``, numpy < 2; ``.ci/run`` creates it) against the
+  served tiny policy of `tests/serve_helpers.py` on a free port (``port=8000`` → that port), after
+  a prelude that defines the robot's inputs (``img``, ``wrist``, ``eef_pos``, ..., ``depth``).
+  Without that environment it skips locally and fails in CI, as `tests/test_serve_e2e.py` does.
+
 The Quickstart runs as written (pi0.5's layout, 512 tokens of 2048) and the model block runs on the
 ``tiny`` config, as it says.
 """
@@ -18,6 +24,7 @@ The Quickstart runs as written (pi0.5's layout, 512 tokens of 2048) and the mode
 from __future__ import annotations
 
 import functools
+import json
 import pathlib
 import re
 
@@ -108,7 +115,50 @@ def test_closed_loop_block_runs_with_the_tiny_policy(monkeypatch):
     assert np.isfinite(np.asarray(records.actions)).all()
 
 
-COVERED = ("Quickstart", "The model", "The closed loop as a function")
+#: The robot's inputs the serve block reads (LIBERO: 224² images, 8-D state; depth at 112²).
+SERVE_PRELUDE = """
+import json
+import numpy as np
+rng = np.random.default_rng(0)
+img = rng.integers(0, 256, (256, 256, 3)).astype(np.uint8)
+wrist = rng.integers(0, 256, (256, 256, 3)).astype(np.uint8)
+eef_pos, axis_angle, gripper_qpos = np.zeros(3), np.zeros(3), np.zeros(2)
+task_description = "put the red cube in the bin"
+depth = np.full((112, 112), 1.2, np.float32)
+"""
+
+
+def test_serve_client_block_runs_against_the_served_tiny_policy():
+    import subprocess
+
+    from serve_helpers import client_python, in_ci, tiny_policy
+
+    from depthcache_jax import serve
+
+    client = client_python()
+    if client is None:
+        reason = "no openpi-client environment (.venv-client): see tests/test_serve_e2e.py"
+        if in_ci():
+            raise RuntimeError(f"CI=true but {reason}")
+        pytest.skip(reason)
+    (block,) = [b for b in BLOCKS if b[0].startswith("Serve an openpi checkpoint")]
+    _, _, code = block
+    assert "port=8000" in code
+    server = serve.PolicyServer(tiny_policy(), "127.0.0.1", 0).start()
+    try:
+        script = SERVE_PRELUDE + code.replace("port=8000", f"port={server.port}")
+        script += "\nprint(json.dumps([list(np.shape(action_chunk)), bool(np.isfinite(action_chunk).all())]))\n"
+        done = subprocess.run(
+            [client, "-c", script], capture_output=True, text=True, timeout=240, check=False
+        )
+    finally:
+        server.stop()
+    assert done.returncode == 0, done.stderr[-3000:]
+    shape, finite = json.loads(done.stdout.strip().splitlines()[-1])
+    assert shape == [10, 7] and finite
+
+
+COVERED = ("Quickstart", "The model", "The closed loop as a function", "Serve an openpi")
 OTHERS = [block for block in BLOCKS if not block[0].startswith(COVERED)]
 
 

@@ -21,6 +21,7 @@ from collections.abc import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from depthcache_jax.models.config import ModelConfig
 from depthcache_jax.models.gemma import Block, Gemma
@@ -54,12 +55,13 @@ class FastVPrune:
     keep: int = 256
 
 
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class _Segment:
-    """A contiguous slice of layers and the prefix its K/V cache covers."""
+    """A contiguous slice of layers and the prefix its K/V cache covers (a pytree: benchmarks jit
+    the prefix pass and the Euler step apart)."""
 
-    start: int
-    stop: int
+    start: int = struct.field(pytree_node=False)
+    stop: int = struct.field(pytree_node=False)
     mask: jax.Array  # [B, P_seg] valid prefix keys
     bias: jax.Array | None  # [B, P_seg] proportional-attention logit bias
     cache: tuple[jax.Array, jax.Array]  # ([n, B, P_seg, K, H], same)
@@ -82,7 +84,10 @@ def _dense_params(key: jax.Array, in_dim: int, out_dim: int) -> dict[str, jax.Ar
     return {"bias": jnp.zeros((out_dim,), jnp.float32), "kernel": kernel}
 
 
-def _dense(params: Mapping[str, jax.Array], x: jax.Array, dtype: jnp.dtype) -> jax.Array:
+def _dense(params: Mapping[str, jax.Array], x: jax.Array) -> jax.Array:
+    """openpi's ``nnx.Linear`` heads (no dtype): computed in the promoted dtype of input and kernel,
+    so f32 inputs (noisy actions, the time embedding) promote bf16 weights to f32."""
+    dtype = jnp.promote_types(x.dtype, params["kernel"].dtype)
     return x.astype(dtype) @ params["kernel"].astype(dtype) + params["bias"].astype(dtype)
 
 
@@ -120,22 +125,59 @@ def init_params(config: ModelConfig, key: jax.Array) -> dict:
     return jax.tree.map(lambda p: p.astype(config.param_dtype), params)
 
 
+_RANDOM_POOL = (1 << 24) - 3  # a prime: rows of any width start at different pool offsets
+
+
+@functools.partial(jax.jit, static_argnames=("config", "dtype"))
+def random_params(config: ModelConfig, key: jax.Array, dtype: str | None = None) -> dict:
+    """Random parameters of openpi's tree drawn directly in ``dtype`` on the device (benchmarks).
+
+    Unlike `init_params` nothing is zero (openpi zero-initialises the adaptive norms, which would
+    make a fresh action expert ignore the prefix and hide differences between runtimes), and no
+    float32 copy is made: pi0.5 in bf16 is 6.7 GB. One normal draw of at most 2^24 values is
+    spread over the leaves (consecutive, wrapping around for a larger model), so the call compiles
+    in seconds whatever the tree. Matrices get std ``fan_in^-1/2`` (fan-in read off the
+    second-to-last axis), vectors and small kernels 0.1. ``dtype`` defaults to ``config.dtype``.
+    """
+    dtype = jnp.dtype(config.dtype if dtype is None else dtype)
+    abstract = jax.eval_shape(functools.partial(init_params, config), key)
+    leaves, treedef = jax.tree.flatten(abstract)
+    total = sum(leaf.size for leaf in leaves)
+    pool_size = min(total, _RANDOM_POOL)
+    pool = jax.random.normal(key, (pool_size,), dtype)
+    drawn, offset = [], 0
+    for leaf in leaves:
+        if offset + leaf.size <= pool_size:
+            values = jax.lax.slice(pool, (offset,), (offset + leaf.size,))
+        else:
+            index = (jnp.arange(leaf.size, dtype=jnp.uint32) + np.uint32(offset)) % pool_size
+            values = pool[index]
+        offset = (offset + leaf.size) % pool_size
+        std = 0.1 if leaf.ndim < 2 or leaf.shape[-2] <= 3 else leaf.shape[-2] ** -0.5
+        drawn.append(values.reshape(leaf.shape) * jnp.asarray(std, dtype))
+    return jax.tree.unflatten(treedef, drawn)
+
+
 # ---- images -----------------------------------------------------------------------------------
 
 
 def resize_with_pad(
     images: jax.Array, height: int, width: int, pad_value: float = -1.0
 ) -> jax.Array:
-    """Bilinear resize of ``[B, h, w, C]`` to fit ``height × width`` with the aspect ratio kept,
-    centred and padded with ``pad_value`` (openpi's ``resize_with_pad``; -1 is black in [-1, 1])."""
+    """Bilinear resize of float ``[B, h, w, C]`` in [-1, 1] to fit ``height × width`` with the
+    aspect ratio kept, clipped to [-1, 1], centred and padded with ``pad_value`` (openpi's model-side
+    ``resize_with_pad``; -1 is black).
+
+    As openpi, it uses ``jax.image.resize``'s default antialiasing: a shrink (a 180×320 camera to
+    224²) averages over the source pixels a target pixel covers instead of sampling two of them.
+    """
     batch, in_height, in_width, channels = images.shape
     if (in_height, in_width) == (height, width):
         return images
     ratio = max(in_width / width, in_height / height)
     new_height, new_width = int(in_height / ratio), int(in_width / ratio)
-    resized = jax.image.resize(
-        images, (batch, new_height, new_width, channels), method="bilinear", antialias=False
-    )
+    resized = jax.image.resize(images, (batch, new_height, new_width, channels), method="bilinear")
+    resized = jnp.clip(resized, -1.0, 1.0)
     top = (height - new_height) // 2
     left = (width - new_width) // 2
     pads = ((0, 0), (top, height - new_height - top), (left, width - new_width - left), (0, 0))
@@ -185,8 +227,23 @@ def encode_images(
         raise ValueError(f"images: cameras differ in batch size: {batches}")
     stacked = jnp.concatenate(processed, axis=0)
     check_images(config.vision, stacked)
-    tokens = _vision(config).apply({"params": params["PaliGemma"]["img"]}, stacked)
+    if config.runtime == "fast":
+        from depthcache_jax.models import fast
+
+        tokens = fast.encode(config, fast.prepare(config, params), stacked)
+    else:
+        tokens = _vision(config).apply({"params": _tree(params)["PaliGemma"]["img"]}, stacked)
     return tuple(jnp.split(tokens, len(names), axis=0))
+
+
+def _tree(params):
+    """The openpi tree (the reference runtime cannot read `fast.RuntimeParams`)."""
+    if not isinstance(params, Mapping):
+        raise TypeError(
+            f"params: the reference runtime needs the openpi parameter tree, got "
+            f"{type(params).__name__} (RuntimeParams are for ModelConfig.runtime='fast')"
+        )
+    return params
 
 
 def concat_cameras(
@@ -325,21 +382,46 @@ def _run_layers(config, llm_params, start, stop, xs, positions, mask, bias, cond
 
 
 def posemb_sincos(time: jax.Array, width: int, min_period: float, max_period: float) -> jax.Array:
-    """openpi's sine-cosine embedding of scalar times ``[B]`` → ``[B, width]`` (sin half, cos half)."""
+    """openpi's sine-cosine embedding of scalar times ``[B]`` → ``[B, width]`` (sin half, cos half).
+
+    The frequencies are rounded as openpi rounds them (``1 / period · 2 · π``).
+    """
     fraction = jnp.linspace(0.0, 1.0, width // 2)
     period = min_period * (max_period / min_period) ** fraction
-    sinusoid = time.astype(jnp.float32)[:, None] * (2.0 * jnp.pi / period)[None, :]
+    sinusoid = time.astype(jnp.float32)[:, None] * (1.0 / period * 2 * jnp.pi)[None, :]
     return jnp.concatenate([jnp.sin(sinusoid), jnp.cos(sinusoid)], axis=-1)
 
 
+def euler_times(num_steps: int) -> np.ndarray:
+    """The ``num_steps`` times openpi's sampling loop visits, ``[num_steps]`` float32.
+
+    openpi starts at t = 1 and adds ``dt = -1/num_steps`` in float32 after every step (so t drifts
+    by float rounding, e.g. 0.70000005); this reproduces that sequence exactly.
+    """
+    dt = np.float32(-1.0 / num_steps)
+    times, time = [], np.float32(1.0)
+    for _ in range(num_steps):
+        times.append(time)
+        time = np.float32(time + dt)
+    return np.asarray(times, np.float32)
+
+
+def euler_update(x_t: jax.Array, v_t: jax.Array, num_steps: int) -> jax.Array:
+    """openpi's Euler update ``x_t + dt·v_t`` with ``dt = -1/num_steps`` a Python float: the
+    product stays in ``v_t``'s dtype (rounded to bf16 at inference), the sum is in f32."""
+    return x_t + (-1.0 / num_steps) * v_t
+
+
 def _time_condition(config: ModelConfig, params: Mapping, time: jax.Array) -> jax.Array:
-    """pi0.5's adaRMS condition: sincos(t) → time_mlp_in → swish → time_mlp_out → swish."""
-    dtype = _dtype(config)
+    """pi0.5's adaRMS condition: sincos(t) → time_mlp_in → swish → time_mlp_out → swish.
+
+    In float32, as openpi: the embedding is f32 and promotes the (bf16) MLP weights.
+    """
     emb = posemb_sincos(
         time, config.action_expert.width, config.time_min_period, config.time_max_period
     )
-    hidden = jax.nn.swish(_dense(params["time_mlp_in"], emb, dtype))
-    return jax.nn.swish(_dense(params["time_mlp_out"], hidden, dtype))
+    hidden = jax.nn.swish(_dense(params["time_mlp_in"], emb))
+    return jax.nn.swish(_dense(params["time_mlp_out"], hidden))
 
 
 def _embed_prefix(config, params, image_tokens, text_tokens):
@@ -415,11 +497,15 @@ def _prefix_pass(
 
 
 def _suffix_velocity(config, params, segments, offset, x_t, time):
-    """One suffix pass: the action expert on ``x_t`` ``[B, H, A]`` at ``time`` → ``v_t`` fp32."""
+    """One suffix pass: the action expert on ``x_t`` ``[B, H, A]`` at ``time`` → ``v_t``.
+
+    As openpi: ``action_in_proj`` runs in f32 (``x_t`` is f32) and its output is cast to the compute
+    dtype; ``v_t`` comes out of ``action_out_proj`` in the compute dtype (bf16 at inference).
+    """
     dtype = _dtype(config)
     batch, horizon, _ = x_t.shape
     cond = _time_condition(config, params, jnp.broadcast_to(time, (batch,)))
-    hidden = _dense(params["action_in_proj"], x_t, dtype)
+    hidden = _dense(params["action_in_proj"], x_t).astype(dtype)
     positions = offset[:, None] + jnp.arange(horizon, dtype=jnp.int32)[None, :]
     llm_params = params["PaliGemma"]["llm"]
     for seg in segments:
@@ -433,7 +519,7 @@ def _suffix_velocity(config, params, segments, offset, x_t, time):
             cond, None, seg.cache,
         )  # fmt: skip
     _, out = _llm(config).apply({"params": llm_params}, (None, hidden), cond, method=Gemma.final)
-    return _dense(params["action_out_proj"], out, dtype).astype(jnp.float32)
+    return _dense(params["action_out_proj"], out)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "attention_layers", "prune"))
@@ -506,25 +592,37 @@ def sample_actions(
             f"got {prune}"
         )
     layers = _attention_layers(config, attention_layers)
+    shape = (batch, config.action_horizon, config.action_dim)
+    if noise is None:
+        noise = jax.random.normal(key, shape, jnp.float32)
+    elif tuple(noise.shape) != shape:
+        raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
+
+    if config.runtime == "fast":
+        from depthcache_jax.models import fast
+
+        actions, attention, kept = fast.sample(
+            config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask,
+            noise, image_sizes, layers, prune,
+        )  # fmt: skip
+        return (actions, attention) if prune is None else (actions, attention, kept)
+
+    params = _tree(params)
     segments, stats, offset, kept = _prefix_pass(
         config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask,
         image_sizes, prune,
     )  # fmt: skip
     attention = jnp.mean(stats[jnp.asarray(layers)], axis=0)
     attention = jnp.where(image_mask, attention, 0.0)
-
-    shape = (batch, config.action_horizon, config.action_dim)
-    if noise is None:
-        noise = jax.random.normal(key, shape, jnp.float32)
-    elif tuple(noise.shape) != shape:
-        raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
     dt = -1.0 / config.num_steps
 
-    def euler_step(step, x_t):
-        time = 1.0 + step * dt
-        return x_t + dt * _suffix_velocity(config, params, segments, offset, x_t, time)
+    def euler_step(_, carry):
+        x_t, time = carry  # the time advances by dt in f32, as openpi's (see `euler_times`)
+        v_t = _suffix_velocity(config, params, segments, offset, x_t, time)
+        return euler_update(x_t, v_t, config.num_steps), time + dt
 
-    actions = jax.lax.fori_loop(0, config.num_steps, euler_step, noise.astype(jnp.float32))
+    start = (noise.astype(jnp.float32), jnp.float32(1.0))
+    actions, _ = jax.lax.fori_loop(0, config.num_steps, euler_step, start)
     if prune is None:
         return actions, attention
     return actions, attention, kept
@@ -573,7 +671,7 @@ def joint_velocity(
     if bias is not None:
         bias = jnp.concatenate([bias, jnp.zeros((batch, horizon), jnp.float32)], axis=1)
     cond = _time_condition(config, params, time)
-    suffix = _dense(params["action_in_proj"], x_t, dtype)
+    suffix = _dense(params["action_in_proj"], x_t).astype(dtype)
     xs, _ = _run_layers(
         config, params["PaliGemma"]["llm"], 0, config.depth, (prefix, suffix), positions,
         attn_mask, bias, cond, None, None,
@@ -581,7 +679,7 @@ def joint_velocity(
     _, out = _llm(config).apply(
         {"params": params["PaliGemma"]["llm"]}, xs, cond, method=Gemma.final
     )
-    return _dense(params["action_out_proj"], out, dtype).astype(jnp.float32)
+    return _dense(params["action_out_proj"], out).astype(jnp.float32)
 
 
 def compute_loss(
