@@ -81,3 +81,54 @@ def grasp_chunk(cfg: DepthCacheConfig, horizon: int = 4) -> np.ndarray:
     chunk = np.zeros((horizon, cfg.actions.action_dim), np.float32)
     chunk[:, cfg.actions.gripper] = np.linspace(-1.0, 1.0, horizon)
     return chunk
+
+
+# ---- pi0.5's grid: a scene where most patches are free ------------------------------------------
+
+WIDE_GRID = (16, 16)
+WIDE_DEPTH = (64, 64)  # 4x4 pixels per patch
+
+
+def wide_config(**changes) -> DepthCacheConfig:
+    """Primary 16x16 grid (pi0.5's) with 64x64 depth, wrist 16x16 without depth, tokens of width 8."""
+    views = (
+        ViewSpec("base_0_rgb", "primary", WIDE_GRID, DIM, WIDE_DEPTH),
+        ViewSpec("left_wrist_0_rgb", "auxiliary", WIDE_GRID, DIM, None),
+    )
+    return DepthCacheConfig(views=views, **changes)
+
+
+def wide_scene_depth() -> np.ndarray:
+    """64x64 depth of a tabletop seen from the front.
+
+    * far wall (3 m): pixel rows 0-11 = patch rows 0-2;
+    * a table in perspective, depth 62.4 / (row + 15): 2.31 m at pixel row 12, 0.8 m at row 63, at
+      most 3.7% per pixel row (below τ_edge); most patches are near, few far, so K-Means moves
+      well away from its quantile init (0 vs 10 Lloyd iterations give different regions);
+    * a 0.5 m box on pixel rows 36-51, cols 20-35 = patch rows 9-12, cols 5-8 (4x4 patches);
+    * a sensor hole (reads 0) over patches (15, 0) and (15, 1): unknown depth.
+
+    Depth edges: the wall/table border marks patch rows 2 and 3 (32 patches); the box outline marks
+    its 12 border patches and the 16 table patches around it (28): 60 edge patches, so most of the
+    256 patches are free.
+    """
+    rows = np.arange(WIDE_DEPTH[0], dtype=np.float32)[:, None]
+    table = 62.4 / (rows + 15)
+    depth = np.where(rows < 12, 3.0, table) * np.ones(WIDE_DEPTH, np.float32)
+    depth[36:52, 20:36] = 0.5
+    depth[60:64, 0:8] = 0.0
+    return depth.astype(np.float32)
+
+
+def blob_attention(cfg: DepthCacheConfig, rng: np.random.Generator, center=(10, 6)) -> np.ndarray:
+    """Non-one-hot attention: a Gaussian blob (σ = 1 patch) on the target plus low noise everywhere.
+
+    μ and μ + σ protect different sets here (one-hot attention would make them equal)."""
+    attention = np.zeros(cfg.num_tokens, np.float32)
+    rows, cols = cfg.primary.grid
+    y, x = np.mgrid[0:rows, 0:cols]
+    blob = np.exp(-((y - center[0]) ** 2 + (x - center[1]) ** 2) / 2.0)
+    noise = 0.05 * rng.uniform(size=rows * cols)
+    start = cfg.view_offsets[cfg.primary_index]
+    attention[start : start + rows * cols] = (blob.ravel() + noise).astype(np.float32)
+    return attention

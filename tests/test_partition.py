@@ -1,29 +1,19 @@
 """partition.py: deterministic 1-D K-Means vs a NumPy Lloyd reference, eq. (1) ratios, targets."""
 
+import core_reference as ref
+import jax
 import jax.numpy as jnp
 import numpy as np
-from core_helpers import small_config
+from core_helpers import blob_attention, small_config, wide_config, wide_scene_depth
 from hypothesis import given
 from hypothesis import strategies as st
 
 from depthcache_jax.partition import kmeans_1d, merge_ratios, merge_targets, partition
 from depthcache_jax.types import PROTECTED
 
-
-def _reference_kmeans(values, mask, k, iters):
-    data = np.sort(values[mask])
-    if len(data) == 0:
-        return np.zeros(len(values), int), np.zeros(k, np.float32)
-    index = np.clip(((np.arange(k) + 0.5) / k * len(data)).astype(int), 0, len(data) - 1)
-    centroids = data[index].astype(np.float32)
-    for _ in range(iters):
-        labels = np.argmin(np.abs(values[:, None] - centroids[None]), axis=1)
-        for j in range(k):
-            members = mask & (labels == j)
-            if members.any():
-                centroids[j] = values[members].mean()
-    labels = np.argmin(np.abs(values[:, None] - centroids[None]), axis=1)
-    return np.where(mask, labels, 0), centroids
+WIDE = wide_config()
+_partition = jax.jit(partition, static_argnums=0)  # one compile per config
+_reference_kmeans = ref.kmeans
 
 
 @given(st.integers(0, 2**31 - 1), st.integers(1, 4), st.floats(0.0, 0.9))
@@ -69,13 +59,13 @@ def test_partition_labels_protected_and_unknown():
     known = jnp.asarray([True] * 14 + [False] * 2)
     protected = jnp.zeros(16, bool).at[0].set(True)
     region, region_depth, ratio, target = partition(cfg, depth, known, protected)
-    region = np.asarray(region)
-    assert region[0] == PROTECTED
-    assert (region[14:] == cfg.num_regions).all(), "unknown depth goes to its own slot"
-    assert set(region[1:14]) <= set(range(cfg.num_regions))
-    assert abs(float(ratio[cfg.num_regions]) - cfg.r_min) < 1e-6
-    assert np.all(np.diff(np.asarray(region_depth)[: cfg.num_regions]) >= 0)
-    assert abs(float(ratio[cfg.num_regions - 1]) - cfg.r_max) < 1e-6, "farthest region gets r_max"
+    # By hand: the 13 clustered depths 0.67 .. 2.67 (step 1/6) settle into {1-4}, {5-8}, {9-13}
+    # with means 0.917, 1.583, 2.333; eq. (1) gives r = 0.1, 0.1 + 0.6·0.667/1.417 = 0.382, 0.7;
+    # the unknown slot (patches 14, 15) gets r_min. m_k = ⌊r_k·|R_k|⌋ = 0, 1, 3 and ⌊0.1·2⌋ = 0.
+    assert np.asarray(region).tolist() == [PROTECTED] + [0] * 4 + [1] * 4 + [2] * 5 + [3] * 2
+    np.testing.assert_allclose(np.asarray(region_depth)[:3], [11 / 12, 19 / 12, 7 / 3], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ratio), [0.1, 0.1 + 0.6 * 8 / 17, 0.7, 0.1], rtol=1e-6)
+    assert np.asarray(target).tolist() == [0, 1, 3, 0]
 
 
 def test_partition_off_is_one_uniform_region():
@@ -86,3 +76,47 @@ def test_partition_off_is_one_uniform_region():
     assert abs(float(ratio[0]) - cfg.uniform_ratio) < 1e-6
     assert int(target[0]) == int(cfg.uniform_ratio * 16 + 1e-4)
     assert np.asarray(target)[1:].sum() == 0
+
+
+def _wide_inputs():
+    """The 16x16 scene's patch depth, known mask and P = P_att ∪ P_edge, from the NumPy reference."""
+    grid = WIDE.primary.grid
+    depth = wide_scene_depth()
+    patch_depth, known = ref.patch_depth(depth, grid)
+    edges = known & (ref.edge_strength(depth, grid) > WIDE.edge_threshold)
+    rng = np.random.default_rng(0)
+    attention = sum(blob_attention(WIDE, rng) for _ in range(WIDE.warmup_frames))
+    protected = edges | ref.attention_protected(attention[: WIDE.primary.num_patches])
+    return patch_depth, known, protected
+
+
+def test_partition_of_the_16x16_scene_matches_the_reference():
+    """Regions and targets on pi0.5's grid, with K-Means run for ``cfg.kmeans_iters`` iterations."""
+    depth, known, protected = _wide_inputs()
+    region, _, ratio, target = _partition(WIDE, depth, known, protected)
+    want_region, want_ratio, want_target = ref.partition(WIDE, depth, known, protected)
+    np.testing.assert_array_equal(np.asarray(region), want_region)
+    np.testing.assert_allclose(np.asarray(ratio), want_ratio, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(target), want_target)
+    # The scene is one where the iterations matter: the quantile init alone gives other regions.
+    unconverged, _, unconverged_target = ref.partition(WIDE, depth, known, protected, iters=0)
+    assert (unconverged != want_region).sum() == 10
+    assert want_target.tolist() == [8, 21, 22, 0] and unconverged_target.tolist() == [7, 20, 22, 0]
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 0.5), st.floats(0.0, 0.2))
+def test_partition_matches_reference(seed, protected_share, unknown_share):
+    """Three depth clusters of random sizes on 256 patches, random P and holes."""
+    rng = np.random.default_rng(seed)
+    sizes = rng.multinomial(256, rng.dirichlet(np.ones(3)))
+    centers = np.sort(rng.uniform(0.3, 4.0, size=3))
+    depth = np.concatenate([rng.normal(c, 0.15, n) for c, n in zip(centers, sizes)])
+    depth = rng.permutation(np.abs(depth)).astype(np.float32)
+    known = rng.uniform(size=256) >= unknown_share
+    depth = np.where(known, depth, 0.0).astype(np.float32)
+    protected = rng.uniform(size=256) < protected_share
+    region, _, ratio, target = _partition(WIDE, depth, known, protected)
+    want_region, want_ratio, want_target = ref.partition(WIDE, depth, known, protected)
+    np.testing.assert_array_equal(np.asarray(region), want_region)
+    np.testing.assert_allclose(np.asarray(ratio), want_ratio, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(target), want_target)
