@@ -121,13 +121,13 @@ def wide_scene_depth() -> np.ndarray:
 
 
 def blob_attention(cfg: DepthCacheConfig, rng: np.random.Generator, center=(10, 6)) -> np.ndarray:
-    """Non-one-hot attention: a Gaussian blob (σ = 1 patch) on the target plus low noise everywhere.
+    """Non-one-hot attention: a Gaussian blob (σ = 2 patches) on the box plus low noise everywhere.
 
     μ and μ + σ protect different sets here (one-hot attention would make them equal)."""
     attention = np.zeros(cfg.num_tokens, np.float32)
     rows, cols = cfg.primary.grid
     y, x = np.mgrid[0:rows, 0:cols]
-    blob = np.exp(-((y - center[0]) ** 2 + (x - center[1]) ** 2) / 2.0)
+    blob = np.exp(-((y - center[0]) ** 2 + (x - center[1]) ** 2) / 8.0)
     noise = 0.05 * rng.uniform(size=rows * cols)
     start = cfg.view_offsets[cfg.primary_index]
     attention[start : start + rows * cols] = (blob.ravel() + noise).astype(np.float32)

@@ -1,23 +1,29 @@
 """cache.init/step: the state transitions of Sec. III as properties, on a small layout.
 
 Layout (tests/core_helpers.py): primary 4x4 patches with 16x16 depth, a 4x4 wrist view without
-depth, tokens of width 8. N = 5 warmup frames, W = 5, K = 3.
+depth, tokens of width 8. N = 5 warmup frames, W = 5, K = 3. The counts of the stages are checked
+on pi0.5's 16x16 grid (`wide_config`), where most patches are free and partition, eq. (1) and
+eq. (2) move dozens of tokens, against the NumPy reference of tests/core_reference.py.
 """
 
 import functools
 
 import chex
+import core_reference as ref
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from core_helpers import (
     attention_on,
+    blob_attention,
     grasp_chunk,
     make_frame,
     scene_depth,
     small_config,
     transit_chunk,
+    wide_config,
+    wide_scene_depth,
 )
 from hypothesis import given
 from hypothesis import strategies as st
@@ -108,14 +114,16 @@ def test_token_count_follows_eq2_through_the_window():
 def test_protected_patches_are_attention_and_edges():
     depth = scene_depth()
     frames = static_episode(
-        CFG, CFG.warmup_frames, attention=attention_on(CFG, [0, 1]), depth=depth
+        CFG, CFG.warmup_frames, attention=attention_on(CFG, [12, 15]), depth=depth
     )
     state = run(CFG, frames)[-1][1]
     protected = np.asarray(state.protected)
-    assert protected[[0, 1]].all(), "P_att"
-    # The 0.5 m box (pixel rows 8-11, cols 0-3) is patch (2, 0); its outline is a depth edge.
-    edge_patches = {4 * 2 + 0, 4 * 3 + 0, 4 * 2 + 1, 4 * 1 + 0}
-    assert protected[list(edge_patches & {8})].all(), "P_edge"
+    # By hand: the wall/table border (pixel rows 3|4) marks patch rows 0 and 1; the 0.5 m box
+    # (pixel rows 8-11, cols 0-3) is patch 8, its outline also marks 4, 9 and 12 (4-neighbours).
+    edges = {*range(8), 8, 9, 12}
+    attended = {12, 15}
+    assert set(np.flatnonzero(protected).tolist()) == edges | attended
+    assert set(np.flatnonzero(state.attention_protected).tolist()) == attended
     assert (np.asarray(state.region)[protected] == PROTECTED).all()
     assert (np.asarray(state.region)[~protected] >= 0).all()
 
@@ -306,6 +314,65 @@ def test_step_keeps_state_structure_and_dtypes():
     dc.types.check_state(expected, state)
 
 
+# ---- pi0.5's 16x16 grid: the stages' counts against the NumPy reference ------------------------
+
+WIDE = wide_config()
+WIDE_P = WIDE.primary.num_patches
+WIDE_STEPS = WIDE.warmup_frames + WIDE.merge_window + 1
+
+
+@pytest.fixture(scope="module")
+def wide_run():
+    """A static tabletop on the 16x16 grid with blob attention; every step's (frame, out, state)."""
+    rng = np.random.default_rng(11)
+    depth = wide_scene_depth()
+    frames = [make_frame(WIDE, rng, depth, blob_attention(WIDE, rng)) for _ in range(WIDE_STEPS)]
+    return [(frame, *out) for frame, out in zip(frames, run(WIDE, frames), strict=True)]
+
+
+def _wide_reference(frames):
+    grid = WIDE.primary.grid
+    depth, known = ref.patch_depth(wide_scene_depth(), grid)
+    edges = known & (ref.edge_strength(wide_scene_depth(), grid) > WIDE.edge_threshold)
+    attention = sum(np.asarray(f.attention)[:WIDE_P] for f in frames[: WIDE.warmup_frames])
+    attended = ref.attention_protected(attention)
+    region, _, target = ref.partition(WIDE, depth, known, edges | attended)
+    return edges, attended, region, target
+
+
+def test_wide_scene_protection_and_regions_match_reference(wide_run):
+    frames = [frame for frame, _, _ in wide_run]
+    edges, attended, region, target = _wide_reference(frames)
+    # By hand (core_helpers.wide_scene_depth): 32 patches on the wall/table border, 28 around the
+    # box; the blob's μ + σ set is 29 patches, 7 of them not already edges (μ alone: 62 and 34).
+    assert edges.sum() == 60 and attended.sum() == 29 and (edges | attended).sum() == 67
+    state = wide_run[WIDE.warmup_frames - 1][2]
+    assert int(state.phase) == MERGING
+    np.testing.assert_array_equal(state.attention_protected, attended)
+    np.testing.assert_array_equal(state.protected, edges | attended)
+    np.testing.assert_array_equal(state.region, region)
+    # 187 free patches of known depth in three regions (near table, far table, wall) and the two
+    # hole patches at r_min: 51 merges at convergence.
+    assert np.bincount(region[region >= 0]).tolist() == [81, 74, 32, 2]
+    assert target.tolist() == [8, 21, 22, 0]
+    np.testing.assert_array_equal(state.region_target, target)
+
+
+def test_wide_scene_merges_follow_eq2(wide_run):
+    frames = [frame for frame, _, _ in wide_run]
+    target = _wide_reference(frames)[3]
+    counts = []
+    for t in range(1, WIDE_STEPS - WIDE.warmup_frames + 1):
+        frame, reduced, state = wide_run[WIDE.warmup_frames - 1 + t]
+        merges = ref.scheduled(target, t, WIDE.merge_window)
+        np.testing.assert_array_equal(state.region_merged, merges, err_msg=f"frame t0+{t}")
+        counts.append(primary_count(reduced, WIDE))
+        check_invariants(WIDE, frame, reduced, state)
+    # ⌊p·m_k/5⌋ summed over the regions for p = 1 .. 5, then held.
+    assert counts == [256 - 9, 256 - 19, 256 - 29, 256 - 39, 256 - 51, 256 - 51]
+    assert int(wide_run[-1][1].num_tokens) == 256 - 51 + 256, "wrist at full view"
+
+
 # ---- ablation switches: each removes exactly its mechanism ---------------------------------------
 
 
@@ -322,7 +389,18 @@ def test_no_protection_merges_attended_and_edge_patches():
     state = _converged(cfg, attention_on(cfg, [0, 1]))
     assert not np.asarray(state.protected).any()
     assert np.asarray(state.attention_protected)[[0, 1]].all(), "P_att still drives eq. (4)"
-    assert (np.asarray(state.region) >= 0).all()
+    depth, known = ref.patch_depth(scene_depth(), CFG.primary.grid)
+    want_region, _, want_target = ref.partition(cfg, depth, known, np.zeros(P, bool))
+    np.testing.assert_array_equal(state.region, want_region)
+    np.testing.assert_array_equal(state.region_merged, want_target)
+    # The wall row (patches 0-3) is all P_edge in the full run, and 0, 1 are P_att. Here it is the
+    # far region and merges ⌊0.7·4⌋ = 2 tokens: its bipartite sources are patches 0 and 2, so both
+    # merge into a destination (1 or 3).
+    assert np.flatnonzero(want_region == 2).tolist() == [0, 1, 2, 3]
+    assert want_target[2] == 2
+    assignment = np.asarray(state.assignment)
+    assert assignment[0] in (1, 3) and assignment[2] in (1, 3), assignment[:4]
+    assert len(np.unique(assignment)) == P - want_target.sum()
 
 
 def test_no_progressive_merges_in_one_shot():
