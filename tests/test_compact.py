@@ -32,6 +32,8 @@ def test_compact_keeps_every_valid_token_in_raster_order(seed, extra):
     np.testing.assert_array_equal(np.asarray(tokens)[:count], np.asarray(reduced.tokens)[valid])
     assert not np.asarray(mask)[count:].any()
     assert (np.asarray(tokens)[count:] == 0).all()
+    # Padding repeats the last valid position (a cumsum-style rule is unaffected).
+    np.testing.assert_array_equal(np.asarray(positions)[count:], valid[-1])
 
 
 @given(st.integers(0, 2**31 - 1), st.integers(1, 6))
@@ -49,6 +51,9 @@ def test_overflow_folds_into_the_last_slot_without_losing_mass(seed, short):
     ].sum()
     np.testing.assert_allclose(np.asarray(tokens)[-1], folded, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(tokens)[:-1], valid_tokens[: capacity - 1])
+    # Every slot's position, the last included: the folded slot keeps its first token's position.
+    valid = np.flatnonzero(np.asarray(reduced.mask))
+    np.testing.assert_array_equal(np.asarray(positions), valid[:capacity])
 
 
 def test_compact_is_jittable_with_static_capacity():
