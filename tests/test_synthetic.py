@@ -1,5 +1,7 @@
 """The synthetic tabletop scene: deterministic, shaped for any layout, holes on request."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -91,20 +93,36 @@ def test_arm_moves_depth_in_the_primary_view():
     assert float(jnp.abs(during - before).max()) > 0.5
 
 
+@functools.cache
+def _primary_depths(cfg, scene, steps):
+    """``[steps, H, W]`` primary depth of episode 0 (jitted on the depth alone: a fast compile)."""
+    depth = jax.jit(lambda t: synthetic_frame(cfg, jax.random.key(0), t, scene).depth[0])
+    return np.stack([np.asarray(depth(t)) for t in range(steps)])
+
+
 @pytest.mark.parametrize("mode", ["zero", "nan"])
 def test_sensor_holes(mode):
+    """Whole-patch holes are fixed over the episode; pixel drop-outs are redrawn every step."""
     cfg = tiny()
+    steps = 6
     scene = SceneConfig(hole_patches=0.3, hole_pixels=0.05, hole_mode=mode)
-    depth = np.asarray(synthetic_frame(cfg, jax.random.key(0), 4, scene).depth[0])
-    holes = np.isnan(depth) if mode == "nan" else depth == 0
-    assert 0 < holes.mean() < 0.8
-    clean = np.asarray(synthetic_frame(cfg, jax.random.key(0), 4).depth[0])
+    depth = _primary_depths(cfg, scene, steps)
+    clean = _primary_depths(cfg, SceneConfig(), steps)
     assert np.all(np.isfinite(clean) & (clean > 0))
-    # Patch holes are fixed over the episode.
-    later = np.asarray(synthetic_frame(cfg, jax.random.key(0), 9, scene).depth[0])
-    later_holes = np.isnan(later) if mode == "nan" else later == 0
-    both = holes & later_holes
-    assert both.sum() >= 0.5 * holes.sum() - 0.1 * holes.size
+    holes = np.isnan(depth) if mode == "nan" else depth == 0
+    # A hole replaces the reading and nothing else.
+    np.testing.assert_array_equal(np.where(holes, clean, depth), clean)
+    # Per step, the patches that are holes in every pixel (4x4 pixels each: a pixel drop-out rate
+    # of 0.05 alone fills one with probability 1.5e-21) are the same set, every step.
+    per_patch = holes.reshape(steps, 4, 4, 4, 4).transpose(0, 1, 3, 2, 4).reshape(steps, 16, 16)
+    whole = per_patch.all(axis=2)
+    assert 0 < whole[0].sum() < 16
+    for t in range(1, steps):
+        np.testing.assert_array_equal(whole[t], whole[0], err_msg=f"patch holes at step {t}")
+    # Outside them the pixel drop-outs change from step to step.
+    scattered = per_patch[:, ~whole[0]]
+    assert scattered[0].any()
+    assert all((scattered[t] != scattered[0]).any() for t in range(1, steps))
 
 
 def test_drives_the_compressor_through_its_cycle():
