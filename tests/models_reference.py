@@ -31,12 +31,18 @@ def _gelu_tanh(x):
 
 
 def prefix_attention(config, params, image_tokens, image_mask, text_tokens, text_mask, positions,
-                     image_sizes=None):  # fmt: skip
-    """Per-layer text→image attention ``[depth, B, T_img]`` (head mean, valid-text-row mean)."""
+                     image_sizes=None, prune=None):  # fmt: skip
+    """Per-layer text→image attention ``[depth, B, T_img]`` (head mean, valid-text-row mean).
+
+    ``prune=(layer, keep)`` is FastV: after ``layer`` full layers, the ``keep`` valid image tokens
+    with the most attention in layer ``layer - 1`` go on, in their order and with their original
+    position ids; later layers give pruned tokens 0. Returns ``(attention, kept [B, T_img])`` then.
+    """
     llm = {k: np.asarray(v, np.float64) for k, v in _flat(params["PaliGemma"]["llm"]).items()}
     width = config.prefix_expert.width
     batch, num_image = image_mask.shape
     out = np.zeros((config.depth, batch, num_image))
+    kept = np.zeros((batch, num_image), bool)
     for b in range(batch):
         text = llm["embedder/input_embedding"][np.asarray(text_tokens[b])] * np.sqrt(width)
         x = np.concatenate([np.asarray(image_tokens[b], np.float64), text], axis=0)
@@ -44,16 +50,23 @@ def prefix_attention(config, params, image_tokens, image_mask, text_tokens, text
         bias = np.zeros(len(valid))
         if image_sizes is not None:
             bias[:num_image] = np.log(np.maximum(np.asarray(image_sizes[b], np.float64), 1.0))
-        rows = np.flatnonzero(np.concatenate([np.zeros(num_image, bool), text_mask[b]]))
+        ids = np.asarray(positions[b])
+        slots = np.arange(num_image)  # original image slot of each image row still present
         for layer in range(config.depth):
+            if prune is not None and layer == prune[0]:
+                scores = np.where(np.asarray(image_mask[b]), out[layer - 1, b], -np.inf)
+                slots = np.sort(np.argsort(-scores, kind="stable")[: prune[1]])
+                keep = np.concatenate([slots, num_image + np.arange(len(valid) - num_image)])
+                x, valid, bias, ids = x[keep], valid[keep], bias[keep], ids[keep]
+            rows = np.flatnonzero(valid & (np.arange(len(valid)) >= len(slots)))
             w = {k[len("layers/") :]: v[layer] for k, v in llm.items() if k.startswith("layers/")}
             y = _rms(x, w["pre_attention_norm/scale"])
-            k = _rope(y @ w["attn/kv_einsum/w"][0, 0], positions[b])
+            k = _rope(y @ w["attn/kv_einsum/w"][0, 0], ids)
             v = y @ w["attn/kv_einsum/w"][1, 0]
             heads = []
             stat = np.zeros(len(valid))
             for n in range(config.prefix_expert.num_heads):
-                q = _rope(y @ w["attn/q_einsum/w"][n], positions[b]) / np.sqrt(k.shape[-1])
+                q = _rope(y @ w["attn/q_einsum/w"][n], ids) / np.sqrt(k.shape[-1])
                 logits = q @ k.T + bias[None, :]
                 logits[:, ~valid] = -np.inf
                 logits[~valid, :] = 0.0  # padding rows: uniform (never used)
@@ -61,12 +74,14 @@ def prefix_attention(config, params, image_tokens, image_mask, text_tokens, text
                 probs /= probs.sum(axis=1, keepdims=True)
                 stat += probs[rows].mean(axis=0) / config.prefix_expert.num_heads
                 heads.append(probs @ v @ w["attn/attn_vec_einsum/w"][n])
-            out[layer, b] = stat[:num_image]
+            out[layer, b, slots] = stat[: len(slots)]
             x = x + sum(heads)
             y = _rms(x, w["pre_ffw_norm/scale"])
             gating = w["mlp/gating_einsum"]
             x = x + (_gelu_tanh(y @ gating[0]) * (y @ gating[1])) @ w["mlp/linear"]
-    return out
+        kept[b, slots] = True
+    kept &= np.asarray(image_mask, bool)
+    return out if prune is None else (out, kept)
 
 
 def _flat(tree, prefix=""):

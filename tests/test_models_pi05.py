@@ -1,5 +1,6 @@
 """pi0.5 model on the tiny config: masks, positions, attention, lean layout, FastV, compile counts."""
 
+import dataclasses
 import functools
 
 import jax
@@ -219,6 +220,60 @@ def test_fastv_keeps_top_k_and_full_keep_is_identity(params, batch):
     np.testing.assert_allclose(full_attention, attention, rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError, match="prune"):
         _sample(params, batch, prune=models.FastVPrune(layer=CONFIG.depth, keep=4))
+
+
+DEEP = CONFIG.replace(
+    name="tiny-depth3",
+    prefix_expert=dataclasses.replace(CONFIG.prefix_expert, depth=3),
+    action_expert=dataclasses.replace(CONFIG.action_expert, depth=3),
+)
+
+
+@pytest.fixture(scope="module")
+def deep(batch):
+    """Three layers (so FastV's last full layer, 1, and first pruned layer, 2, differ) and a
+    DepthCache-like input: 32 of 48 image tokens valid, scattered, with their patch ids (gaps)."""
+    rng = np.random.default_rng(8)
+    mask = np.zeros((BATCH, 3 * N), bool)
+    for b in range(BATCH):
+        mask[b, rng.choice(3 * N, 32, replace=False)] = True
+    ids = jnp.broadcast_to(jnp.arange(3 * N, dtype=jnp.int32), mask.shape)
+    return random_params(DEEP, seed=3), dict(batch, image_mask=jnp.asarray(mask)), ids
+
+
+def test_fastv_after_layer_2_equals_reference(deep):
+    """The pruned pass against the NumPy reference: ranked by layer 1, kept tokens keep their
+    original position ids in layer 2."""
+    params, b, ids = deep
+    _, after_cut, kept = _sample(
+        params, b, config=DEEP, positions=ids, prune=models.FastVPrune(layer=2, keep=20),
+        attention_layers=(2,),
+    )  # fmt: skip
+    image_mask, text_mask = np.asarray(b["image_mask"]), np.asarray(b["text_mask"])
+    positions = np.asarray(models.prefix_positions(b["image_mask"], b["text_mask"], ids)[0])
+    reference, want_kept = prefix_attention(
+        DEEP, params, b["image_tokens"], image_mask, b["text_tokens"], text_mask, positions,
+        prune=(2, 20),
+    )  # fmt: skip
+    np.testing.assert_array_equal(kept, want_kept)
+    np.testing.assert_allclose(after_cut, reference[2], rtol=1e-4, atol=1e-6)
+    # The ranking layer matters here: layer 0's top 20 is another set.
+    by_layer0 = np.argsort(-np.where(image_mask, reference[0], -np.inf), axis=1)[:, :20]
+    assert any(set(by_layer0[i]) != set(np.flatnonzero(want_kept[i])) for i in range(BATCH))
+
+
+def test_fastv_keeping_every_valid_token_equals_the_unpruned_pass(deep):
+    """Keeping exactly the 32 valid tokens after layer 2 drops only masked ones: actions and
+    attention equal the unpruned pass on the same gapped position ids."""
+    params, b, ids = deep
+    actions, attention = _sample(params, b, config=DEEP, positions=ids)
+    pruned, pruned_attention, kept = _sample(
+        params, b, config=DEEP, positions=ids, prune=models.FastVPrune(layer=2, keep=32)
+    )
+    np.testing.assert_array_equal(kept, b["image_mask"])
+    np.testing.assert_allclose(pruned, actions, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(pruned_attention, attention, rtol=1e-5, atol=1e-7)
+    assert float(np.abs(actions).max()) > 0
 
 
 def test_cached_sampling_matches_joint_pass(params, batch):
