@@ -11,11 +11,13 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from models_reference import random_params  # noqa: E402
 
 from depthcache_jax import compressors, models  # noqa: E402
 from depthcache_jax.models.config import tiny_config  # noqa: E402
 from depthcache_jax.rollout import (  # noqa: E402
     LoopConfig,
+    act,
     episode_success,
     init_loop,
     instruction_tokens,
@@ -161,3 +163,30 @@ def test_identity_is_the_uncompressed_reference_in_the_same_path():
     _, records = jax.device_get(_jitted_rollout(cfg, params, text, jax.random.key(1)))
     np.testing.assert_array_equal(records.num_tokens, [cfg.num_tokens] * 2)
     assert np.asarray(records.kept).all()
+
+
+def test_the_model_gets_the_configured_position_ids(setup):
+    """``positions="patch"`` sends each token's patch id, ``"cumsum"`` openpi's rule: `act` equals
+    the model called directly with those ids, on a mask with gaps where the rules differ."""
+    cfg, _, text = setup
+    params = random_params(cfg.model, seed=2)  # nothing zero: the actions see the prefix
+    rng = np.random.default_rng(3)
+    num = cfg.num_tokens
+    tokens = jnp.asarray(rng.normal(size=(num, cfg.model.width)).astype(np.float32))
+    mask = jnp.zeros(num, bool).at[rng.choice(num, 20, replace=False)].set(True)
+    patch_ids = jnp.arange(num, dtype=jnp.int32)  # a merged token keeps its patch's id
+    key = jax.random.key(4)
+
+    def direct(image_positions):
+        actions, _ = models.sample_actions(
+            cfg.model, params, tokens[None], mask[None], image_positions, text[0][None],
+            text[1][None], key,
+        )  # fmt: skip
+        return np.asarray(actions[0, :, :7])
+
+    expected = {"patch": direct(patch_ids[None]), "cumsum": direct(None)}
+    assert np.abs(expected["patch"] - expected["cumsum"]).max() > 1e-3, "the rules must differ"
+    for rule, want in expected.items():
+        rule_cfg = dataclasses.replace(cfg, positions=rule)
+        chunk, *_ = act(rule_cfg, params, text, tokens, mask, patch_ids, jnp.ones(num, int), key)
+        np.testing.assert_allclose(np.asarray(chunk), want, rtol=1e-6, atol=1e-6, err_msg=rule)
