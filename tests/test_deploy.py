@@ -124,8 +124,16 @@ def test_deployment_loop_compiles_once_per_bucket_and_reports():
     # would miss a re-lowering).
     for index in summary["calls_that_compiled"]:
         assert index == 0 or stats.buckets[index] not in stats.buckets[:index], stats.compiles
-    assert 0.0 <= summary["padding_waste"] < 1.0
-    assert summary["read_count_ms_median"] >= 0.0
+    # The reported numbers, recomputed from the records: each call's bucket is the smallest
+    # default bucket holding its count; the waste is Σ(bucket − count) / Σ bucket.
+    counts = [int(r.num_tokens) for r in records]
+    buckets = [select_bucket(c, make_buckets(cfg.num_tokens)) for c in counts]
+    assert stats.counts == counts and stats.buckets == buckets
+    assert summary["buckets_used"] == sorted(set(buckets))
+    assert summary["tokens_mean"] == pytest.approx(np.mean(counts))
+    waste = sum(b - c for b, c in zip(buckets, counts)) / sum(buckets)
+    assert summary["padding_waste"] == pytest.approx(waste)
+    assert summary["read_count_ms_median"] == pytest.approx(np.median(stats.read_ms[1:]))
     # A second run (new seed) compiles nothing.
     _, again = deploy.run_deployment(cfg, params, text, jax.random.key(1), num_calls=2)
     assert again.summary()["calls_that_compiled"] in ([], [0]), again.compiles
