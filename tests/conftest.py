@@ -1,4 +1,5 @@
-"""Test session setup: CPU, deterministic hypothesis, and the XLA:CPU flag MJX arms need."""
+"""Test session setup: CPU, hypothesis profiles (``HYPOTHESIS_PROFILE``: ``ci`` by default, fixed
+examples; ``random`` for local search), and the XLA:CPU flag MJX arms need."""
 
 import os
 
@@ -12,12 +13,14 @@ xla_flags.configure()
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 
-settings.register_profile(
-    "ci",
-    derandomize=True,
+_COMMON = dict(
     deadline=None,
-    max_examples=15,
     print_blob=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
-settings.load_profile("ci")
+# CI: the same 15 examples per property on every run, so a red CI is a change, never luck.
+settings.register_profile("ci", derandomize=True, max_examples=15, **_COMMON)
+# Local search (README, "Development"): fresh random examples each run, more of them; a failure is
+# saved in .hypothesis/ and replayed first on the next run.
+settings.register_profile("random", derandomize=False, max_examples=200, **_COMMON)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
