@@ -1,5 +1,6 @@
 """partition.py: deterministic 1-D K-Means vs a NumPy Lloyd reference, eq. (1) ratios, targets."""
 
+import chex
 import core_reference as ref
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,7 @@ from depthcache_jax.partition import kmeans_1d, merge_ratios, merge_targets, par
 from depthcache_jax.types import PROTECTED
 
 WIDE = wide_config()
-_partition = jax.jit(partition, static_argnums=0)  # one compile per config
+_partition = jax.jit(chex.assert_max_traces(partition, n=1), static_argnums=0)  # WIDE only
 _reference_kmeans = ref.kmeans
 
 
