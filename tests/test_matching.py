@@ -85,5 +85,10 @@ def test_reduce_views_offsets_and_dtype():
     reduced = reduce_views((first, second), (jnp.asarray([1, 1, 2, 3]), jnp.asarray([0, 0])))
     assert reduced.tokens.dtype == jnp.bfloat16
     assert np.asarray(reduced.mask).tolist() == [False, True, True, True, True, False]
+    # Invalid slots hold zero tokens and size 0; positions are the slot indices.
+    assert (np.asarray(reduced.tokens, np.float32)[[0, 5]] == 0).all()
+    assert np.asarray(reduced.sizes).tolist() == [0, 2, 1, 1, 2, 0]
+    assert np.asarray(reduced.positions).tolist() == list(range(6))
+    assert reduced.positions.dtype == jnp.int32
     assert np.asarray(reduced.assignment).tolist() == [1, 1, 2, 3, 4, 4]
     assert int(reduced.num_tokens) == 4

@@ -60,3 +60,13 @@ def test_protection_set_matches_reference(seed, num_std, kind, enabled):
 def test_constant_attention_protects_nothing():
     for value in (0.0, 0.3):
         assert not np.asarray(attention_protection(jnp.full((16,), value), 1.0)).any()
+
+
+def test_edge_exactly_at_the_threshold_is_not_an_edge():
+    """τ_edge is exceeded strictly; a patch of unknown depth is never an edge."""
+    edge = jnp.asarray([0.04, 0.05, 0.06, 0.5], jnp.float32)
+    known = jnp.asarray([True, True, True, False])
+    protected, _ = protection_set(
+        jnp.zeros(4), edge, known, num_std=1.0, edge_threshold=0.05, enabled=True
+    )
+    assert np.asarray(protected).tolist() == [False, False, True, False]

@@ -38,6 +38,19 @@ def test_history_ring_buffer_and_motion():
     assert np.asarray(moving_patches(history, valid, 0.01)).tolist() == [False, True]
 
 
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 1.0))
+def test_motion_matches_reference(seed, known_share):
+    """Depth range over the known history entries ≥ ε, with holes anywhere in the history."""
+    rng = np.random.default_rng(seed)
+    history = rng.uniform(0.5, 0.52, size=(5, 40)).astype(np.float32)
+    valid = rng.uniform(size=(5, 40)) < known_share
+    got = np.asarray(moving_patches(jnp.asarray(history), jnp.asarray(valid), 0.01))
+    for patch in range(40):
+        values = history[valid[:, patch], patch]
+        want = len(values) >= 2 and values.max() - values.min() >= np.float32(0.01)
+        assert bool(got[patch]) == want, patch
+
+
 def test_unknown_entries_never_move():
     history = jnp.asarray([[1.0], [0.0], [5.0]])
     valid = jnp.asarray([[True], [False], [False]])
