@@ -75,3 +75,30 @@ def test_merge_reduction_size_and_full_view_identity():
     assert kept == 16 - int(CFG.aux_merge_ratio * 16)
     full = np.asarray(aux_reduce(CFG, tokens, jnp.asarray(AUX_FULL)))
     np.testing.assert_array_equal(full, np.arange(16))
+
+
+# Thresholds that are exact in float32, so the comparisons are tested on their boundary.
+EXACT = CFG.replace(aux_motion_high=0.5, aux_motion_low=0.25, aux_gripper_change=0.5)
+HALF_RANGE = np.array([-0.25, 0.25, -0.25, 0.25, -0.25, 0.25])  # range exactly 0.5
+
+
+@pytest.mark.parametrize(
+    ("mode", "motion", "gripper", "expected"),
+    [
+        (AUX_FULL, 0.5, STABLE, AUX_FULL),  # motion must exceed aux_motion_high
+        (AUX_FULL, 0.75, HALF_RANGE, AUX_MERGE),  # a range equal to aux_gripper_change is stable
+        (AUX_MERGE, 0.25, CLOSING, AUX_MERGE),  # motion must be below aux_motion_low
+        (AUX_MERGE, 0.125, CLOSING, AUX_FULL),
+    ],
+)
+def test_thresholds_are_strict_where_documented(mode, motion, gripper, expected):
+    in_force = jnp.asarray(gripper[0], jnp.float32)
+    got, _ = aux_transition(EXACT, jnp.asarray(mode, jnp.int32), in_force, chunk(motion, gripper))
+    assert int(got) == expected
+
+
+def test_unknown_first_command_is_recorded_as_zero():
+    actions = np.asarray(chunk(0.0, STABLE)).copy()
+    actions[0, 6] = np.nan
+    _, now = aux_transition(CFG, jnp.asarray(AUX_FULL), jnp.asarray(-1.0), jnp.asarray(actions))
+    assert float(now) == 0.0
