@@ -47,6 +47,9 @@ def test_merge_ratios_eq1():
     # Empty regions neither set d_min/d_max nor divide by zero.
     sparse = merge_ratios(jnp.asarray([0.0, 1.0, 3.0]), jnp.asarray([0, 2, 2]), 0.1, 0.7)
     np.testing.assert_allclose(np.asarray(sparse), [0.1, 0.1, 0.7], rtol=1e-6)
+    # A one-patch region counts, and a spread below 1 m is a spread.
+    near = merge_ratios(jnp.asarray([0.5, 0.6, 0.9]), jnp.asarray([1, 3, 2]), 0.1, 0.7)
+    np.testing.assert_allclose(np.asarray(near), [0.1, 0.25, 0.7], rtol=1e-5)
 
 
 def test_merge_targets_floor():
@@ -71,12 +74,21 @@ def test_partition_labels_protected_and_unknown():
 
 def test_partition_off_is_one_uniform_region():
     cfg = small_config(use_depth_partition=False)
-    depth = jnp.asarray(np.linspace(0.5, 3.0, 16), jnp.float32)
-    region, _, ratio, target = partition(cfg, depth, jnp.ones(16, bool), jnp.zeros(16, bool))
-    assert set(np.asarray(region).tolist()) == {0}
-    assert abs(float(ratio[0]) - cfg.uniform_ratio) < 1e-6
-    assert int(target[0]) == int(cfg.uniform_ratio * 16 + 1e-4)
-    assert np.asarray(target)[1:].sum() == 0
+    depth = np.linspace(0.5, 3.0, 16).astype(np.float32)
+    known = np.arange(16) < 12
+    protected = np.arange(16) % 5 == 0  # patches 0, 5, 10, 15
+    region, region_depth, ratio, target = partition(
+        cfg, jnp.asarray(depth), jnp.asarray(known), jnp.asarray(protected)
+    )
+    assert np.asarray(region).tolist() == [PROTECTED if p else 0 for p in protected]
+    # The region's depth is the mean over its patches of known depth (not 0, 5, 10, 12-15).
+    np.testing.assert_allclose(
+        np.asarray(region_depth), [depth[known & ~protected].mean(), 0, 0, 0], rtol=1e-6
+    )
+    np.testing.assert_allclose(np.asarray(ratio), [cfg.uniform_ratio, 0, 0, 0])
+    assert np.asarray(target).tolist() == [int(cfg.uniform_ratio * 12 + 1e-4), 0, 0, 0]
+    assert region.dtype == target.dtype == jnp.int32
+    assert region_depth.dtype == ratio.dtype == jnp.float32
 
 
 def _wide_inputs():
@@ -99,6 +111,7 @@ def test_partition_of_the_16x16_scene_matches_the_reference():
     np.testing.assert_array_equal(np.asarray(region), want_region)
     np.testing.assert_allclose(np.asarray(ratio), want_ratio, rtol=1e-5)
     np.testing.assert_array_equal(np.asarray(target), want_target)
+    assert region.dtype == target.dtype == jnp.int32 and ratio.dtype == jnp.float32
     # The scene is one where the iterations matter: the quantile init alone gives other regions.
     unconverged, _, unconverged_target = ref.partition(WIDE, depth, known, protected, iters=0)
     assert (unconverged != want_region).sum() == 10
