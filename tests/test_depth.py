@@ -1,5 +1,6 @@
 """depth.py against a NumPy reference: patch median/mean over valid pixels, edges, holes."""
 
+import core_reference as ref
 import jax.numpy as jnp
 import numpy as np
 from hypothesis import given
@@ -82,3 +83,29 @@ def test_step_edge_marks_both_sides_and_holes_are_not_edges():
     holes = np.ones((16, 16), np.float32)
     holes[4:8, 4:8] = 0.0
     assert np.asarray(edge_strength(jnp.asarray(holes), GRID, True)).max() == 0.0
+
+
+def test_known_needs_exactly_the_minimum_share_of_valid_pixels():
+    """25% of a 4x4 patch is 4 pixels: 4 valid pixels give a known depth, 3 do not."""
+    depth = np.zeros((16, 16), np.float32)
+    depth[0, 0:4] = 2.0  # patch 0: 4 valid pixels
+    depth[0, 4:7] = 3.0  # patch 1: 3 valid pixels
+    value, known, fraction = patch_depth(jnp.asarray(depth), GRID, "median", 0.25)
+    assert np.asarray(known)[:3].tolist() == [True, False, False]
+    assert np.asarray(value)[:2].tolist() == [2.0, 0.0]
+    np.testing.assert_allclose(np.asarray(fraction)[:3], [0.25, 0.1875, 0.0])
+
+
+def test_non_square_maps_match_reference():
+    """A 12x32 map on a 3x4 grid (4x8 pixels per patch): rows and columns are not swapped."""
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.5, 3.0, size=(12, 32)).astype(np.float32)
+    depth[rng.uniform(size=depth.shape) < 0.2] = 0.0
+    for relative in (True, False):
+        got = np.asarray(edge_strength(jnp.asarray(depth), (3, 4), relative))
+        want = ref.edge_strength(depth, (3, 4), relative)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    value, known, _ = patch_depth(jnp.asarray(depth), (3, 4), "median", 0.25)
+    want_value, want_known = ref.patch_depth(depth, (3, 4))
+    np.testing.assert_array_equal(np.asarray(known), want_known)
+    np.testing.assert_allclose(np.asarray(value), want_value, rtol=1e-6)
