@@ -3,9 +3,11 @@
 import json
 import os
 
+import numpy as np
 import pytest
 
 from depthcache_jax.cli import format_table, main
+from depthcache_jax.compact import make_buckets, select_bucket
 
 
 def test_format_table_aligns_columns():
@@ -38,8 +40,13 @@ def test_synthetic_job_writes_table_and_files(tmp_path, capsys):
     for name in ("token_map.png", "tokens_over_time.png", "token_map.gif", "summary.json"):
         assert os.path.getsize(out / name) > 0, name
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 8 and len(summary["tokens_per_step"]) == 8
-    assert 0 < summary["retention_rho"] <= 1
+    assert summary["steps"] == 8 and summary["num_tokens_total"] == 32  # two 4x4 views
+    counts = np.asarray(summary["tokens_per_step"])
+    assert counts[0] == 32 and counts.min() < 32, "the first step passes every token"
+    assert summary["tokens_min"] == counts.min()
+    assert summary["tokens_mean"] == pytest.approx(counts.mean())
+    assert summary["retention_rho"] == pytest.approx(counts.mean() / 32)
+    assert summary["retention_rho_after_warmup"] == pytest.approx(counts[5:].mean() / 32)
 
 
 def _boom(config, state, frame):
@@ -88,6 +95,19 @@ def test_closed_loop_job_writes_table_video_and_plot(tmp_path, capsys, monkeypat
     for name in ("identity", "depthcache", "fastv"):
         assert summary["compressors"][name]["nonfinite_tokens"] == 0
     assert isinstance(summary["token_map_call"], int)
+    total = 2 * 16  # two cameras of 4x4 tokens
+    for name in ("identity", "depthcache"):
+        result = summary["compressors"][name]
+        counts = np.asarray(result["tokens_per_call"])
+        buckets = [select_bucket(int(c), make_buckets(total)) for c in counts]
+        assert result["episodes"] == 1, name
+        assert result["retention_rho"] == pytest.approx(counts.mean() / total), name
+        waste = sum(b - c for b, c in zip(buckets, counts)) / sum(buckets)
+        assert result["padding_waste"] == pytest.approx(waste), name
+        assert result["buckets_used"] == sorted(set(buckets)), name
+    uncompressed = summary["compressors"]["identity"]
+    assert uncompressed["tokens_per_call"] == [total] * len(uncompressed["tokens_per_call"])
+    assert uncompressed["padding_waste"] == 0.0
 
 
 def test_help_shows_defaults_and_groups_the_synthetic_flags(capsys):
