@@ -351,6 +351,27 @@ def resolve_loop(args):
     return model, params, note, names, base
 
 
+def default_checkpoint(model_name: str, task: str, package_dir=None):
+    """Where the main job looks for trained weights when ``--checkpoint`` is not given.
+
+    First the package's multi-task checkpoint ``depthcache_jax/checkpoints/<model>`` (what
+    ``experiments/train_policy.py`` writes) when its ``policy.json`` lists ``task``; then the
+    single-task ``checkpoints/<model>_<task>`` of the working directory or of the repository. The
+    returned path may not exist (then the job runs random weights and says so).
+    """
+    import pathlib
+
+    package_dir = pathlib.Path(package_dir or pathlib.Path(__file__).resolve().parent)
+    shipped = package_dir / "checkpoints" / model_name
+    info = shipped / "policy.json"
+    if (shipped / "params").is_dir() and info.is_file():
+        if task in json.loads(info.read_text()).get("tasks", []):
+            return shipped
+    legacy = pathlib.Path(f"checkpoints/{model_name}_{task}")
+    in_repo = package_dir.parent / legacy
+    return legacy if legacy.is_dir() or not in_repo.is_dir() else in_repo
+
+
 def _policy(args):
     """``(model config, params, note)``: the trained checkpoint when there is one, else random."""
     import pathlib
@@ -365,12 +386,10 @@ def _policy(args):
         from depthcache_jax.models.config import tiny_config
 
         model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
-    default = f"checkpoints/{model.name}_{args.task}"
-    path = pathlib.Path(args.checkpoint or default)
-    if args.checkpoint is None and not path.is_dir():
-        # An editable install run from elsewhere: the repository's own checkpoints folder.
-        in_repo = pathlib.Path(__file__).resolve().parents[1] / default
-        path = in_repo if in_repo.is_dir() else path
+    if args.checkpoint is not None:
+        path = pathlib.Path(args.checkpoint)
+    else:
+        path = default_checkpoint(model.name, args.task)
     if (path / "params").is_dir() or (args.checkpoint and path.is_dir()):
         params = models.load_openpi_params(path, model)
         info = path / "policy.json"

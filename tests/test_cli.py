@@ -146,3 +146,20 @@ def test_token_map_call_is_one_where_the_primary_view_is_merged():
         f["compressor_state"] = type("State", (), {"phase": np.int32(index >= 2)})()
     assert pick_token_map_call(_Views, never) == (3, False)
     assert pick_token_map_call(_Views, [frame(4), frame(4), frame(4)]) == (1, False)
+
+
+def test_default_checkpoint_prefers_the_shipped_multi_task_policy(tmp_path, monkeypatch):
+    from depthcache_jax.cli import default_checkpoint
+
+    package = tmp_path / "repo" / "depthcache_jax"
+    shipped = package / "checkpoints" / "policy_small"
+    monkeypatch.chdir(tmp_path)
+    legacy = "checkpoints/policy_small_stack"
+    assert str(default_checkpoint("policy_small", "stack", package)) == legacy  # nothing there
+    (shipped / "params").mkdir(parents=True)
+    (shipped / "policy.json").write_text(json.dumps({"tasks": ["pick_place", "stack"]}))
+    assert default_checkpoint("policy_small", "stack", package) == shipped
+    # A task the shipped policy was not trained on falls back to a single-task checkpoint.
+    (tmp_path / "repo" / "checkpoints" / "policy_small_sort").mkdir(parents=True)
+    found = default_checkpoint("policy_small", "sort", package)
+    assert found == tmp_path / "repo" / "checkpoints" / "policy_small_sort"
