@@ -2,18 +2,18 @@
 
 The linen modules (`siglip.py`, `gemma.py`, `pi05.py`'s reference path) follow openpi's control
 flow: the layer stacks are ``nn.scan`` loops and the Euler integration a ``fori_loop``. On XLA:GPU
-each such loop is a device ``while`` whose condition returns to the host every iteration, so the GPU
-drains between layers and every layer's dozens of kernels are launched one by one, and each
-iteration dynamic-slices its layer's weights out of the stacked parameters. At batch 1 that, not the
-arithmetic, is what the model call costs (issue 11: 2.4 ms per Euler step against a 0.2 ms
-bandwidth limit).
+each is a device ``while``: every iteration dynamic-slices its layer's weights out of the stacked
+parameters and launches that layer's dozens of small kernels, which cannot fuse across layers. Issue
+11 measured 2.4 ms per Euler step against a 0.2 ms bandwidth limit, the shape of a launch-bound
+loop; ``experiments/bench_model.py`` measures both runtimes part by part.
 
 This module computes the same functions as straight-line code:
 
 - the layer loops unrolled in Python (27 SigLIP layers, 18 prefix layers, 18 suffix layers per
   Euler step), so XLA fuses across layers and can launch long runs of kernels as a CUDA graph; the
   Euler loop is a ``lax.scan`` of ``num_steps`` iterations around that body by default, or
-  unrolled too (``ModelConfig.euler_loop="unrolled"``: one flat graph, 12× the compile time);
+  unrolled too (``ModelConfig.euler_loop="unrolled"``: one flat graph; pi0.5 took 12× as long to
+  compile on a CPU);
 - weights in the layout a GEMM reads (`prepare_params`): one fused ``[W, (N + 2K)·H]`` QKV matrix
   and one ``[W, 2F]`` gate/up matrix per layer, per-layer arrays instead of a stack, matmul weights
   already in the compute dtype; `prepare_params` is exact (reshapes, transposes and casts only);
