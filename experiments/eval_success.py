@@ -4,16 +4,25 @@ For each compressor (by registry name) one jitted ``vmap(rollout)`` over ``--see
 (different seeds → different initial scenes) runs one episode each (``⌈max_steps / execute⌉`` model
 calls; an episode that succeeds early auto-resets and the rest is ignored). Reported per compressor:
 success rate (episode 0 of every seed), image tokens per model call and retention ρ over episode 0,
-compile and run wall time. The policy is the trained checkpoint (``checkpoints/<model>_<task>``)
-when present, else random weights (then success is meaningless, and the result file says so).
+compile and run wall time, episodes per second. The policy is the trained checkpoint
+(``checkpoints/<model>_<task>``) when present, else random weights (then success is meaningless,
+and the result file says so).
 
-Writes ``experiments/results/eval_success_<task>_<device>.{json,md}`` with command, commit, device
-and date.
+``--devices N`` (default: every device JAX sees) splits the environments over a 1-D mesh of N
+devices (`depthcache_jax.sharding`: ``shard_map`` of ``vmap(rollout)`` per device). A device runs
+its environments as vmaps of ``--chunk`` (default ``⌈seeds / all devices⌉``, the same for every
+``--devices``), one after another, so 1 and N devices run the same per-device program and give
+the same results bit for bit (``tests/test_sharding.py``). The seeds are padded with copies of
+seed 0 to a whole number of chunks per device; the padding is dropped before anything is counted.
+
+Writes ``experiments/results/eval_success_<task>_<device>[_x<N>].{json,md}`` (``_x<N>`` for N > 1)
+with command, commit, device and date.
 
 Usage:
   python experiments/eval_success.py --seeds 4 --compressors identity,depthcache          # CPU
   JAX_PLATFORMS=cuda python experiments/eval_success.py --seeds 64 \\
       --compressors identity,depthcache,tome_uniform,random,pool2x2,fastv                 # GPU
+  JAX_PLATFORMS=cuda python experiments/eval_success.py --seeds 512 --devices 8 ...       # 8 GPUs
 """
 
 from __future__ import annotations
@@ -38,24 +47,67 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import dataclasses  # noqa: E402
+import functools  # noqa: E402
 
 from common import git_commit  # noqa: E402
 
-from depthcache_jax import compressors, rollout  # noqa: E402
+from depthcache_jax import compressors, rollout, sharding  # noqa: E402
 from depthcache_jax.cli import parse_overrides, resolve_loop  # noqa: E402
 
 
-def evaluate(cfg, params, text, seeds: int, base_seed: int) -> dict:
-    """One compressor: ``vmap(rollout)`` over seeds; success and tokens over episode 0."""
-    keys = jax.random.split(jax.random.key(base_seed), seeds)
-    batched = jax.jit(jax.vmap(rollout.rollout, in_axes=(None, None, None, 0)), static_argnums=0)
+@functools.cache
+def batched_rollout(cfg, mesh, chunk: int):
+    """``vmap(rollout)`` over keys in chunks, split over ``mesh``: jitted once per argument set."""
+    return sharding.data_parallel(
+        functools.partial(rollout.rollout, cfg), mesh, in_axes=(None, None, 0), chunk=chunk
+    )
+
+
+def rollout_seeds(
+    cfg, params, text, keys, mesh, chunk: int | None = None
+) -> tuple[rollout.StepRecord, dict]:
+    """The records of ``vmap(rollout)`` over ``keys`` on ``mesh`` (padding run, then dropped).
+
+    Args:
+      cfg, params, text: as for `rollout.rollout`.
+      keys: ``[S]`` one PRNG key per environment.
+      mesh: a `sharding.make_mesh` mesh.
+      chunk: environments per vmap; default `sharding.default_chunk` (independent of ``mesh``).
+
+    Returns:
+      ``(records, timing)``: host `StepRecord` with leading ``[S, num_calls]`` axes; ``timing``
+      holds ``compile_s``, ``run_s`` and the padded batch (``rows``, ``per_device``, ``chunk``).
+    """
+    chunk = sharding.default_chunk(keys.shape[0]) if chunk is None else int(chunk)
+    padded, size = sharding.pad_batch(keys, mesh, chunk)
+    params, text = sharding.replicate((params, text), mesh)
+    padded = sharding.shard_batch(padded, mesh)
     start = time.perf_counter()
-    compiled = batched.lower(cfg, params, text, keys).compile()
+    compiled = batched_rollout(cfg, mesh, chunk).lower(params, text, padded).compile()
     compile_s = time.perf_counter() - start
     start = time.perf_counter()
-    _, records = jax.block_until_ready(compiled(params, text, keys))
+    _, records = jax.block_until_ready(compiled(params, text, padded))
     run_s = time.perf_counter() - start
-    records = jax.device_get(records)
+    rows = int(padded.shape[0])
+    timing = {
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "rows": rows,
+        "per_device": rows // mesh.size,
+        "chunk": chunk,
+    }
+    return sharding.unpad(sharding.gather(records), size), timing
+
+
+def evaluate(
+    cfg, params, text, seeds: int, base_seed: int, mesh=None, chunk: int | None = None
+) -> dict:
+    """One compressor: ``vmap(rollout)`` over seeds (split over ``mesh``, default one device,
+    in vmaps of ``chunk``: `rollout_seeds`); success and tokens over episode 0."""
+    mesh = sharding.make_mesh(1) if mesh is None else mesh
+    keys = jax.random.split(jax.random.key(base_seed), seeds)
+    records, timing = rollout_seeds(cfg, params, text, keys, mesh, chunk)
+    run_s = timing["run_s"]
     first = records.episode == 0  # [seeds, calls]
     success = (records.success & first).any(axis=1)
     tokens = np.where(first, records.num_tokens, 0).sum(axis=1) / np.maximum(first.sum(axis=1), 1)
@@ -66,8 +118,14 @@ def evaluate(cfg, params, text, seeds: int, base_seed: int) -> dict:
         "tokens_per_call_mean": float(tokens.mean()),
         "retention_rho": float(tokens.mean() / cfg.num_tokens),
         "calls_per_episode": cfg.calls_per_episode,
-        "compile_s": compile_s,
+        "devices": mesh.size,
+        "per_device_batch": timing["per_device"],
+        "chunk": timing["chunk"],
+        "padding_envs": timing["rows"] - seeds,
+        "compile_s": timing["compile_s"],
         "run_s": run_s,
+        # Every env runs num_calls calls (one episode, auto-reset after an early success).
+        "episodes_per_s": seeds / run_s,
         "ms_per_call_per_env": run_s * 1e3 / (seeds * cfg.num_calls),
     }
 
@@ -86,9 +144,27 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--sim-resolution", type=int, default=None)
+    parser.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="split the seeds over the first N devices (default: all that JAX sees)",
+    )
+    parser.add_argument(
+        "--chunk",
+        type=int,
+        default=None,
+        help="environments per vmap on a device (default: seeds / all devices, rounded up)",
+    )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
 
+    try:
+        mesh = sharding.make_mesh(args.devices, flag="--devices")
+    except ValueError as error:
+        parser.error(str(error))
+    if args.seeds < 1 or (args.chunk is not None and args.chunk < 1):
+        parser.error(f"--seeds {args.seeds} / --chunk {args.chunk}: need at least 1")
     model, params, note, names, base = resolve_loop(args)
     print(f"policy: {note}", flush=True)
     text = rollout.instruction_tokens(base)
@@ -99,12 +175,13 @@ def main(argv=None) -> dict:
         fields = {f.name for f in dataclasses.fields(compressor.config)}
         compressor = compressor.replace(**{k: v for k, v in overrides.items() if k in fields})
         cfg = rollout.make_loop_config(base.task, model, compressor, execute=args.execute)
-        results[name] = evaluate(cfg, params, text, args.seeds, args.seed)
+        results[name] = evaluate(cfg, params, text, args.seeds, args.seed, mesh, args.chunk)
         r = results[name]
         print(
             f"{name:>20s}: success {r['successes']}/{r['seeds']}, tokens/call "
             f"{r['tokens_per_call_mean']:.1f} (rho {r['retention_rho']:.3f}), compile "
-            f"{r['compile_s']:.1f} s, run {r['run_s']:.1f} s",
+            f"{r['compile_s']:.1f} s, run {r['run_s']:.1f} s "
+            f"({r['episodes_per_s']:.2f} episodes/s on {mesh.size} device(s))",
             flush=True,
         )
     device = jax.devices()[0]
@@ -114,6 +191,8 @@ def main(argv=None) -> dict:
         "git_commit": git_commit(),
         "device": device.device_kind,
         "platform": device.platform,
+        "devices": mesh.size,
+        "processes": jax.process_count(),
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "jax_version": jax.__version__,
         "task": args.task,
@@ -126,6 +205,7 @@ def main(argv=None) -> dict:
         "results": results,
     }
     tag = re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
+    tag += f"_x{mesh.size}" if mesh.size > 1 else ""
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"eval_success_{args.task}_{tag}")
     with open(stem + ".json", "w") as handle:
@@ -135,19 +215,22 @@ def main(argv=None) -> dict:
         "",
         f"- command: `{result['command']}`",
         f"- git commit: `{result['git_commit']}`",
-        f"- device: {device.device_kind} ({device.platform}), jax {jax.__version__}",
+        f"- device: {mesh.size} x {device.device_kind} ({device.platform}), jax {jax.__version__}; "
+        f"seeds split over the devices ({results[names[0]]['per_device_batch']} per device in "
+        f"vmaps of {results[names[0]]['chunk']}, {results[names[0]]['padding_envs']} padding "
+        "env(s) dropped)",
         f"- date: {result['date']}",
         f"- policy: {model.name}; {note}",
         f"- {base.num_tokens} image tokens uncompressed; {args.execute} actions per model call",
         "",
-        "| compressor | success | tokens/call | ρ | compile s | run s | ms/call/env |",
-        "|---|---|---|---|---|---|---|",
+        "| compressor | success | tokens/call | ρ | compile s | run s | episodes/s | ms/call/env |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
         lines.append(
             f"| {name} | {r['successes']}/{r['seeds']} ({r['success_rate']:.2f}) | "
             f"{r['tokens_per_call_mean']:.1f} | {r['retention_rho']:.3f} | {r['compile_s']:.1f} | "
-            f"{r['run_s']:.1f} | {r['ms_per_call_per_env']:.2f} |"
+            f"{r['run_s']:.1f} | {r['episodes_per_s']:.2f} | {r['ms_per_call_per_env']:.2f} |"
         )
     with open(stem + ".md", "w") as handle:
         handle.write("\n".join(lines) + "\n")

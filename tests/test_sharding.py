@@ -1,0 +1,99 @@
+"""Data parallelism over devices: the mesh, padding, `data_parallel`, and the multi-device checks.
+
+This process has one CPU device (XLA fixes the count when JAX starts), so the checks that need
+several run `tests/sharding_check.py` in a subprocess with
+``XLA_FLAGS=--xla_force_host_platform_device_count=4``: `eval_success` on 4 devices equals 1
+device bit for bit (padding included), and served robots batched on one device or spread over
+four get the same replies.
+"""
+
+from depthcache_jax import xla_flags  # noqa: E402
+
+xla_flags.configure()  # before any JAX computation
+
+import os  # noqa: E402
+import pathlib  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from depthcache_jax import sharding  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CHECK = ROOT / "tests" / "sharding_check.py"
+
+
+def test_mesh_over_too_many_devices_names_the_flag():
+    assert sharding.make_mesh().size == jax.device_count()
+    assert sharding.make_mesh(1).axis_names == (sharding.BATCH,)
+    for count in (0, jax.device_count() + 1):
+        with pytest.raises(ValueError, match=f"--devices {count}: need 1 <= --devices <= ") as err:
+            sharding.make_mesh(count)
+        assert "xla_force_host_platform_device_count" in str(err.value)
+    with pytest.raises(ValueError, match="--robots 9"):
+        sharding.make_mesh(9, flag="--robots")
+
+
+def test_eval_success_refuses_more_devices_than_there_are(capsys):
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import eval_success
+
+    with pytest.raises(SystemExit):
+        eval_success.main(["--devices", str(jax.device_count() + 1), "--model", "tiny"])
+    assert "--devices" in capsys.readouterr().err
+
+
+def test_padding_repeats_row_zero_to_whole_chunks_per_device():
+    mesh = sharding.make_mesh(1)
+    assert sharding.default_chunk(5) == -(-5 // jax.device_count())
+    assert [sharding.padded_size(n, mesh, 2) for n in (1, 2, 3, 4)] == [2, 2, 4, 4]
+    assert sharding.padded_size(3, mesh) == 3
+    tree = {"a": np.arange(3), "key": jax.random.split(jax.random.key(0), 3)}
+    padded, size = sharding.pad_batch(tree, mesh, 2)
+    assert size == 3 and padded["a"].tolist() == [0, 1, 2, 0]
+    np.testing.assert_array_equal(
+        jax.random.key_data(padded["key"][3]), jax.random.key_data(tree["key"][0])
+    )
+    assert sharding.unpad(padded, size)["a"].tolist() == [0, 1, 2]
+    with pytest.raises(ValueError, match="disagree on the batch size"):
+        sharding.pad_batch({"a": np.zeros(2), "b": np.zeros(3)}, mesh)
+
+
+def test_data_parallel_equals_vmap_in_any_chunking():
+    mesh = sharding.make_mesh(1)
+
+    def fn(weight, x, key):
+        return jnp.tanh(x @ weight) + jax.random.normal(key, (3,))
+
+    weight = jax.random.normal(jax.random.key(1), (4, 3))
+    x = jax.random.normal(jax.random.key(2), (6, 4))
+    keys = jax.random.split(jax.random.key(3), 6)
+    want = jax.vmap(fn, in_axes=(None, 0, 0))(weight, x, keys)
+    for chunk in (None, 1, 2, 3, 6):
+        run = sharding.data_parallel(fn, mesh, (None, 0, 0), chunk=chunk)
+        got = sharding.gather(run(sharding.replicate(weight, mesh), x, keys))
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="not a multiple of chunk 4"):
+        sharding.data_parallel(fn, mesh, (None, 0, 0), chunk=4)(weight, x, keys)
+    with pytest.raises(ValueError, match="in_axes must be 0 or None"):
+        sharding.data_parallel(fn, mesh, (None, 1, 0))
+
+
+@pytest.mark.slow
+def test_four_cpu_devices_give_the_single_device_results():
+    env = dict(os.environ)
+    # Keep compiling cheap: both programs of each comparison are compiled with the same flags,
+    # so bit equality under them says the same as under full optimisation (checked by hand:
+    # `python tests/sharding_check.py` without it gives the same lines, ~4x slower).
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    run = subprocess.run(
+        [sys.executable, str(CHECK)], env=env, capture_output=True, text=True, timeout=1200
+    )
+    assert run.returncode == 0, run.stdout + run.stderr[-4000:]
+    passed = {line.split()[1] for line in run.stdout.splitlines() if line.startswith("ok ")}
+    assert passed >= {"eval_devices_equal", "eval_padding", "eval_summary_equal"}, run.stdout
