@@ -123,7 +123,172 @@ def check_eval() -> None:
     _ok("eval_summary_equal", start)
 
 
-CHECKS = {"placement": check_placement, "eval": check_eval}
+SEEDS = (1, 2, 3)  # three robots: two share device 0 when the policy has two devices
+CALLS = 5
+RESET = (1, 3)  # robot 1 starts a new episode at call 3: all 32 tokens, a bucket of its own
+
+
+def _serve_policy(devices: int, max_batch: int, warmup: str):
+    from serve_helpers import DEPTHCACHE_SETTINGS, tiny_checkpoint
+
+    from depthcache_jax import serve
+
+    policy = serve.ServedPolicy.from_checkpoint(
+        serve.get_spec("tiny"),
+        tiny_checkpoint(),
+        compressor="depthcache",
+        overrides=dict(DEPTHCACHE_SETTINGS),
+        devices=devices,
+        max_batch=max_batch,
+    )
+    policy.warmup(warmup)
+    return policy
+
+
+def _observation(robot: int, call: int) -> dict:
+    from depthcache_jax.serve.probe import scene_observation
+
+    obs = scene_observation(SEEDS[robot], call)
+    if (robot, call) == RESET:
+        obs["reset"] = True
+    return obs
+
+
+def _replay(policy) -> list[list[dict]]:
+    """The robots' calls in lockstep: per call, each device's robots as one `infer_batch`
+    (``max_batch > 1``) or one by one."""
+    sessions = [policy.new_session() for _ in SEEDS]
+    replies = [[] for _ in SEEDS]
+    for call in range(CALLS):
+        if policy.max_batch == 1:
+            for robot, session in enumerate(sessions):
+                replies[robot].append(policy.infer(session, _observation(robot, call)))
+            continue
+        for device in policy.devices:
+            robots = [r for r, session in enumerate(sessions) if session.device == device]
+            batch = [sessions[r] for r in robots]
+            out = policy.infer_batch(batch, [_observation(r, call) for r in robots])
+            for robot, reply in zip(robots, out, strict=True):
+                assert not isinstance(reply, Exception), reply
+                replies[robot].append(reply)
+    return replies
+
+
+def _same_replies(a, b, what: str, exact: bool = True) -> None:
+    for robot, (left, right) in enumerate(zip(a, b, strict=True)):
+        for call, (x, y) in enumerate(zip(left, right, strict=True)):
+            where = f"{what}: robot {robot} call {call}"
+            for key in ("image_tokens", "bucket", "episode"):
+                assert x["compression"][key] == y["compression"][key], (where, key)
+            if exact:
+                assert np.array_equal(x["actions"], y["actions"]), where
+            else:
+                np.testing.assert_allclose(x["actions"], y["actions"], atol=1e-5, err_msg=where)
+
+
+def check_serve() -> None:
+    """Robots spread over devices and/or batched get the replies they get alone."""
+    from depthcache_jax import deploy
+    from depthcache_jax.serve import policy as served
+
+    start = time.perf_counter()
+    alone = _replay(_serve_policy(1, 1, "none"))
+    spread = _replay(_serve_policy(2, 1, "none"))
+    placed = [r[0]["compression"]["device"] for r in spread]
+    assert placed == [str(jax.devices()[i]) for i in (0, 1, 0)], placed  # round-robin
+    _same_replies(alone, spread, "one by one, 1 vs 2 devices")
+    _ok("serve_spread", start)
+
+    start = time.perf_counter()
+    together = _replay(_serve_policy(1, 4, "none"))
+    policy = _serve_policy(2, 4, "all")
+    traces, compiles = dict(served.TRACES), deploy.BACKEND_COMPILES["count"]
+    batched = _replay(policy)
+    assert dict(served.TRACES) == traces, "a batched call traced after warmup"
+    assert deploy.BACKEND_COMPILES["count"] == compiles, "a batched call compiled after warmup"
+    assert {r[0]["compression"]["batch"] for r in together} == {3}
+    assert [r[0]["compression"]["batch"] for r in batched] == [2, 1, 2]
+    buckets = [r[RESET[1]]["compression"]["bucket"] for r in together]
+    assert buckets[RESET[0]] == 32 and len(set(buckets)) == 2, buckets  # two model calls
+    _same_replies(together, batched, "batched, 3 robots on 1 device vs 2 devices")
+    _same_replies(alone, batched, "batched vs one by one", exact=False)
+
+    from depthcache_jax.serve.observation import ObservationError
+
+    first, second = (policy.new_session(policy.devices[0]) for _ in range(2))
+    bad = _observation(0, 0)
+    del bad["observation/depth"]
+    replies = policy.infer_batch([first, second], [bad, _observation(2, 0)])
+    assert isinstance(replies[0], ObservationError) and first.calls == 0, replies[0]
+    assert np.array_equal(replies[1]["actions"], batched[2][0]["actions"])  # a batch of one
+    try:
+        policy.infer_batch([first, policy.new_session(policy.devices[1])], [bad, bad])
+    except ValueError as error:
+        assert "different devices" in str(error), error
+    else:
+        raise AssertionError("a batch over two devices was accepted")
+    _ok("serve_batched", start)
+    check_server(policy, batched)
+
+
+def check_server(policy, want) -> None:
+    """The websocket server: robots placed on the emptier device, a device's waiting calls
+    batched, replies as `infer_batch` gives them."""
+    import threading
+
+    import websockets.sync.client
+
+    from depthcache_jax.serve import msgpack_numpy
+    from depthcache_jax.serve.server import DeviceWorker, PolicyServer
+
+    start = time.perf_counter()
+    worker = DeviceWorker(policy, policy.devices[0])
+    sessions = [worker.call(policy.new_session, worker.device).result() for _ in range(2)]
+    worker.call(time.sleep, 0.5)  # busy, so the next two calls wait and go as one batch
+    futures = [worker.submit(s, _observation(r, 0)) for s, r in zip(sessions, (0, 2), strict=True)]
+    first = [future.result(60) for future in futures]
+    worker.stop()
+    assert [reply["compression"]["batch"] for reply in first] == [2, 2], first
+    for reply, robot in zip(first, (0, 2), strict=True):
+        assert np.array_equal(reply["actions"], want[robot][0]["actions"])
+
+    server = PolicyServer(policy, port=0).start()
+    got = [[] for _ in SEEDS]
+    errors = []
+    connected = [threading.Event() for _ in SEEDS]
+    go = threading.Barrier(len(SEEDS), timeout=60)
+
+    def robot(index: int) -> None:
+        try:
+            with websockets.sync.client.connect(f"ws://127.0.0.1:{server.port}") as ws:
+                msgpack_numpy.unpackb(ws.recv())  # metadata: placed and connected
+                connected[index].set()
+                go.wait()
+                for call in range(CALLS):
+                    ws.send(msgpack_numpy.packb(_observation(index, call)))
+                    got[index].append(msgpack_numpy.unpackb(ws.recv()))
+        except Exception as error:  # reported below, from the main thread
+            errors.append(error)
+            connected[index].set()
+            go.abort()
+
+    # Connect one after another (so the placement is known), then all call at once.
+    threads = []
+    for index in range(len(SEEDS)):
+        threads.append(threading.Thread(target=robot, args=(index,)))
+        threads[-1].start()
+        connected[index].wait(60)
+    for thread in threads:
+        thread.join(120)
+    server.stop()
+    assert not errors, errors
+    devices = [replies[0]["compression"]["device"] for replies in got]
+    assert devices == [str(jax.devices()[i]) for i in (0, 1, 0)], devices  # the emptier device
+    _same_replies(want, got, "websocket server vs infer_batch")
+    _ok("serve_server", start)
+
+
+CHECKS = {"placement": check_placement, "eval": check_eval, "serve": check_serve}
 
 if __name__ == "__main__":
     assert jax.device_count() == DEVICES, jax.devices()

@@ -83,6 +83,25 @@ def test_data_parallel_equals_vmap_in_any_chunking():
         sharding.data_parallel(fn, mesh, (None, 1, 0))
 
 
+def test_served_policy_refuses_bad_device_and_batch_settings():
+    from serve_helpers import random_params
+
+    from depthcache_jax import serve
+    from depthcache_jax.serve import cli
+
+    spec = serve.get_spec("tiny")
+    parts = (spec, random_params("tiny"), serve.make_compressor(spec), serve.make_tokenizer(spec))
+    with pytest.raises(ValueError, match=f"--devices {jax.device_count() + 1}: need 1 <= "):
+        serve.ServedPolicy(*parts, devices=jax.device_count() + 1)
+    with pytest.raises(ValueError, match="--max-batch 0: need at least 1"):
+        serve.ServedPolicy(*parts, max_batch=0)
+    policy = serve.ServedPolicy(*parts, max_batch=3)
+    assert policy.devices == tuple(jax.devices()) and policy.metadata()["max_batch"] == 3
+    assert policy.new_session().device == jax.devices()[0]
+    args = cli.build_parser().parse_args(["--devices", "2", "--max-batch", "4"])
+    assert (args.devices, args.max_batch) == (2, 4)
+
+
 @pytest.mark.slow
 def test_four_cpu_devices_give_the_single_device_results():
     env = dict(os.environ)
@@ -96,4 +115,6 @@ def test_four_cpu_devices_give_the_single_device_results():
     )
     assert run.returncode == 0, run.stdout + run.stderr[-4000:]
     passed = {line.split()[1] for line in run.stdout.splitlines() if line.startswith("ok ")}
-    assert passed >= {"eval_devices_equal", "eval_padding", "eval_summary_equal"}, run.stdout
+    want = {"placement", "eval_devices_equal", "eval_padding", "eval_summary_equal"}
+    want |= {"serve_spread", "serve_batched", "serve_server"}
+    assert passed >= want, run.stdout

@@ -3,6 +3,7 @@
 Example:
   depthcache-jax serve --config pi05_libero --checkpoint ~/.cache/openpi/openpi-assets/checkpoints/pi05_libero
   depthcache-jax serve --config tiny --port 0            # random weights, CPU, a free port
+  depthcache-jax serve --config pi05_libero --checkpoint <dir> --devices 8 --max-batch 4   # a fleet
   depthcache-jax serve --config policy_small --checkpoint checkpoints/policy_small_pick_place \\
       --norm-stats none --compressor tome_uniform --set retention=0.5
 """
@@ -70,6 +71,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="compile before serving: every bucket (default), the first call only, or nothing",
     )
     parser.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="spread the robots over the first N devices (default: all that JAX sees); "
+        "the params are copied to each",
+    )
+    parser.add_argument(
+        "--max-batch",
+        type=int,
+        default=1,
+        help="run up to B waiting robots' calls of a device as one batch (default 1: one at a time)",
+    )
+    parser.add_argument(
         "--buckets",
         default=None,
         help="comma-separated image-token capacities (default: 1/2, 5/8, 3/4, 7/8 and all of N)",
@@ -106,6 +120,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             seed=args.seed,
             buckets=buckets,
             default_prompt=args.default_prompt,
+            devices=args.devices,
+            max_batch=args.max_batch,
         )
     except (FileNotFoundError, ValueError, TypeError, KeyError) as error:
         raise SystemExit(f"depthcache-jax serve: {error}") from error

@@ -19,26 +19,38 @@ call compiles (``TRACES`` and `deploy.BACKEND_COMPILES` prove it in the tests).
 
 The sampling noise of call ``c`` of episode ``e`` is ``normal(fold_in(fold_in(key(seed), e), c))``:
 per connection and deterministic, so a robot's actions never depend on other connections.
+
+Several robots (``devices``, ``max_batch``): each `Session` lives on one device (`new_session`
+places new robots round-robin over the first ``devices`` devices, `jax.device_put` of its state;
+the params are replicated to each), so independent robots run on different devices at once.
+`infer_batch` runs up to ``max_batch`` robots' calls of one device as one batch: encoder and
+compressor ``vmap``-ed over the robots, the model once per bucket present (each robot keeps its own
+bucket), every batch padded to ``max_batch`` rows with copies of the first (one compile per piece
+and bucket). A robot's reply depends only on its own calls, not on who shares its batch or device;
+it is not bit-equal to the unbatched path (``max_batch=1``: XLA rounds differently per batch
+shape), but within float rounding and with the same token counts.
 """
 
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import dataclasses
 import functools
+import itertools
 import json
 import logging
 import os
 import pathlib
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from depthcache_jax import compressors, models
+from depthcache_jax import compressors, models, sharding
 from depthcache_jax.compact import compact, make_buckets, select_bucket
 from depthcache_jax.compressors import MODEL, Compressor
 from depthcache_jax.config import DepthCacheConfig
@@ -72,6 +84,7 @@ class Session:
       episode: episodes started on this connection minus one (a ``reset`` increments it).
       call: model calls in the current episode.
       calls: model calls on this connection.
+      device: the device its state lives on and its calls run on (None: JAX's default).
     """
 
     compressor: Any
@@ -80,6 +93,7 @@ class Session:
     episode: int = 0
     call: int = 0
     calls: int = 0
+    device: Any = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,11 +116,10 @@ def _fresh(compressor: Compressor, key: jax.Array):
     return state, jnp.zeros((sum(v.num_patches for v in compressor.views),), jnp.float32)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _compress(compressor: Compressor, state, tokens, depth, attention, chunk, carrying):
-    TRACES["compress"] += 1
+def _compress_one(compressor: Compressor, state, tokens, depth, attention, chunk, carrying):
+    """One robot's compressor step; ``tokens`` per view ``[n, D]``."""
     frame = Frame(
-        tokens=tuple(t[0].astype(jnp.float32) for t in tokens),
+        tokens=tuple(t.astype(jnp.float32) for t in tokens),
         depth=depth,
         attention=attention,
         actions=chunk,
@@ -116,8 +129,34 @@ def _compress(compressor: Compressor, state, tokens, depth, attention, chunk, ca
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _act(spec: _ActSpec, params, reduced: Reduced, text_tokens, text_mask, seed, episode, call):
-    TRACES[f"act/{spec.capacity}"] += 1
+def _compress(compressor: Compressor, state, tokens, depth, attention, chunk, carrying):
+    TRACES["compress"] += 1
+    tokens = tuple(t[0] for t in tokens)
+    return _compress_one(compressor, state, tokens, depth, attention, chunk, carrying)
+
+
+def _stack(rows):
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *rows)
+
+
+def _unstack(tree, size: int) -> tuple:
+    return tuple(jax.tree.map(lambda leaf, i=i: leaf[i], tree) for i in range(size))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _compress_batch(compressor: Compressor, states, tokens, depth, attentions, chunks, carrying):
+    """`_compress_one` over the robots of a batch: ``states``/``attentions`` one per robot (a
+    tuple), the rest with a leading robot axis. Returns the batched `Reduced` and per robot its
+    next state (a tuple, so a session keeps arrays of its own)."""
+    TRACES["compress_batch"] += 1
+    reduced, new = jax.vmap(functools.partial(_compress_one, compressor))(
+        _stack(states), tokens, depth, jnp.stack(attentions), chunks, carrying
+    )
+    return reduced, _unstack(new, len(states))
+
+
+def _act_one(spec: _ActSpec, params, reduced: Reduced, text_tokens, text_mask, seed, episode, call):
+    """One robot's model call on its compacted tokens; ``(actions, attention [N], used)``."""
     tokens, mask, positions = compact(reduced, spec.capacity)
     sizes = compact_sizes(reduced, spec.capacity)
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), episode), call)
@@ -139,6 +178,37 @@ def _act(spec: _ActSpec, params, reduced: Reduced, text_tokens, text_mask, seed,
     slots = jnp.where(mask, positions, num)
     attention_slots = jnp.zeros((num + 1,), jnp.float32).at[slots].add(attention)[:num]
     return actions, attention_slots, kept.sum().astype(jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _act(spec: _ActSpec, params, reduced: Reduced, text_tokens, text_mask, seed, episode, call):
+    TRACES[f"act/{spec.capacity}"] += 1
+    return _act_one(spec, params, reduced, text_tokens, text_mask, seed, episode, call)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _act_batch(
+    spec: _ActSpec, params, reduced: Reduced, rows, text_tokens, text_mask, seed, episode, call
+):
+    """`_act_one` for the batch rows ``rows`` of ``reduced`` (all at ``spec.capacity``); the
+    other arguments have a leading axis in ``rows``' order. Attention per row, as a tuple."""
+    TRACES[f"act_batch/{spec.capacity}"] += 1
+    picked = jax.tree.map(lambda leaf: leaf[rows], reduced)
+    actions, attention, used = jax.vmap(
+        functools.partial(_act_one, spec), in_axes=(None, 0, 0, 0, None, 0, 0)
+    )(params, picked, text_tokens, text_mask, seed, episode, call)
+    return actions, _unstack(attention, rows.shape[0]), used
+
+
+class _Row(NamedTuple):
+    """One robot's call in a batch (`ServedPolicy.infer_batch`)."""
+
+    index: int  # its position in the caller's list
+    session: Session
+    request: Request
+    text: tuple[np.ndarray, np.ndarray]
+    current: Session  # ``session``, or a fresh episode's on a reset
+    start: float
 
 
 def _ms(start: float) -> float:
@@ -182,6 +252,10 @@ class ServedPolicy:
         id) or ``"cumsum"`` (openpi's rule), as `rollout.LoopConfig.positions`.
       proportional_attention: add log(size) to merged tokens' attention logits (ToMe).
       source: what the params are (checkpoint path, or a random-weights note), for the metadata.
+      devices: spread robots over the first N devices (default: all that JAX sees; ``--devices``);
+        the params are copied to each.
+      max_batch: robots' calls of one device run as one batch of up to this many (`infer_batch`;
+        ``--max-batch``); 1 runs each call alone (`infer`).
     """
 
     def __init__(
@@ -198,6 +272,8 @@ class ServedPolicy:
         positions: str = "patch",
         proportional_attention: bool = False,
         source: str = "",
+        devices: int | None = None,
+        max_batch: int = 1,
     ):
         if positions not in ("patch", "cumsum"):
             raise ValueError(f"positions: 'patch' or 'cumsum', got {positions!r}")
@@ -207,8 +283,14 @@ class ServedPolicy:
                 f"compressor {compressor.name!r}: views {compressor.views} do not match the served "
                 f"layout {views}; build it with serve.make_compressor"
             )
+        if int(max_batch) < 1:
+            raise ValueError(f"--max-batch {max_batch}: need at least 1")
         self.spec = spec
         self.params = params
+        self.devices = tuple(sharding.make_mesh(devices, flag="--devices").devices.flat)
+        self.max_batch = int(max_batch)
+        self._device_params = {device: jax.device_put(params, device) for device in self.devices}
+        self._placed = itertools.count()  # new robots go round-robin over the devices
         self.compressor = compressor
         self.tokenizer = tokenizer
         self.norm_stats = None if norm_stats is None else dict(norm_stats)
@@ -300,15 +382,23 @@ class ServedPolicy:
 
     # ---- sessions and calls ---------------------------------------------------------------------
 
-    def new_session(self) -> Session:
-        """A fresh robot: episode 0, nothing seen yet."""
-        return self._episode_start(episode=0, calls=0)
+    def new_session(self, device=None) -> Session:
+        """A fresh robot: episode 0, nothing seen yet, on ``device`` (default: the next of
+        `devices`, round-robin)."""
+        if device is None:
+            device = self.devices[next(self._placed) % len(self.devices)]
+        if device not in self._device_params:
+            raise ValueError(f"new_session: {device} is not one of the policy's {self.devices}")
+        return self._episode_start(episode=0, calls=0, device=device)
 
-    def _episode_start(self, episode: int, calls: int) -> Session:
+    def _episode_start(self, episode: int, calls: int, device) -> Session:
         key = jax.random.fold_in(jax.random.key(self.seed ^ 0x5EED), episode)
-        state, attention = _fresh(self.compressor, key)
+        state, attention = jax.device_put(_fresh(self.compressor, key), device)
         chunk = np.zeros((self.spec.model.action_horizon, self.spec.action_dim), np.float32)
-        return Session(state, attention, chunk, episode=episode, call=0, calls=calls)
+        return Session(state, attention, chunk, episode=episode, call=0, calls=calls, device=device)
+
+    def _params(self, session: Session):
+        return self._device_params[session.device or self.devices[0]]
 
     def tokenize(self, prompt: str, state: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """``(tokens [L], mask [L])`` padded to the model's ``max_token_len`` (a too long prompt
@@ -329,31 +419,74 @@ class ServedPolicy:
           openpi's reply dict: ``actions [H, action_dim]`` float32, ``policy_timing`` (``infer_ms``:
           encode + compress + model), and ``compression``: ``image_tokens`` (what the language
           model ran on), ``image_tokens_full`` (N), ``rho`` (their ratio), ``bucket``,
-          ``compressor``, ``episode``, ``call``, per-stage ms, and ``ignored_keys`` when the
-          observation had keys nothing read.
+          ``compressor``, ``episode``, ``call``, ``device`` (where the robot runs), per-stage ms
+          (and ``batch``, the robots in its batch, from `infer_batch`), and ``ignored_keys`` when
+          the observation had keys nothing read.
 
         Raises:
           ObservationError: a bad observation (the session is left unchanged).
         """
         start = time.perf_counter()
-        request = parse_observation(obs, self.observation_spec)
-        prompt_state = request.state if self.spec.state_in_prompt else None
-        text = self.tokenize(request.prompt, prompt_state)
-        current = (
-            self._episode_start(session.episode + 1, session.calls) if request.reset else session
-        )
+        request, text = self._prepare(obs)
+        current = self._current(session, request)
         prepared = time.perf_counter()
-        tokens = jax.block_until_ready(self._encode(request))
+        tokens = jax.block_until_ready(self._encode(request, self._params(current)))
         encoded = time.perf_counter()
         reduced, compressor_state = jax.block_until_ready(self._compress(current, tokens, request))
         compressed = time.perf_counter()
         count = int(reduced.num_tokens)  # the one host sync the bucket choice needs
         bucket = select_bucket(count, self.buckets)
         actions, attention, used = jax.block_until_ready(
-            self._model_call(bucket, reduced, text, current.episode, current.call)
+            self._model_call(
+                bucket, reduced, text, current.episode, current.call, self._params(current)
+            )
         )
         acted = time.perf_counter()
+        stages = {
+            "preprocess_ms": (prepared - start) * 1e3,
+            "encode_ms": (encoded - prepared) * 1e3,
+            "compress_ms": (compressed - encoded) * 1e3,
+            "model_ms": (acted - compressed) * 1e3,
+        }
+        return self._reply(
+            session,
+            current,
+            request,
+            compressor_state,
+            actions,
+            attention,
+            used,
+            count,
+            bucket,
+            (acted - prepared) * 1e3,
+            stages,
+        )
 
+    def _prepare(self, obs: Mapping) -> tuple[Request, tuple[np.ndarray, np.ndarray]]:
+        request = parse_observation(obs, self.observation_spec)
+        prompt_state = request.state if self.spec.state_in_prompt else None
+        return request, self.tokenize(request.prompt, prompt_state)
+
+    def _current(self, session: Session, request: Request) -> Session:
+        if not request.reset:
+            return session
+        return self._episode_start(session.episode + 1, session.calls, session.device)
+
+    def _reply(
+        self,
+        session: Session,
+        current: Session,
+        request: Request,
+        compressor_state,
+        actions,
+        attention,
+        used,
+        count: int,
+        bucket: int,
+        infer_ms: float,
+        stages: dict,
+    ) -> dict:
+        """Updates ``session`` after its call and builds openpi's reply dict."""
         actions = np.asarray(actions, np.float32)
         if self.norm_stats is not None:
             actions = np.asarray(unnormalize(actions, self.norm_stats["actions"]), np.float32)
@@ -365,7 +498,6 @@ class ServedPolicy:
         session.episode = current.episode
         session.call = current.call + 1
         session.calls = current.calls + 1
-        infer_ms = (acted - prepared) * 1e3
         compression = {
             "compressor": self.compressor.name,
             "image_tokens": used,
@@ -375,10 +507,8 @@ class ServedPolicy:
             "bucket": bucket,
             "episode": current.episode,
             "call": current.call,
-            "preprocess_ms": (prepared - start) * 1e3,
-            "encode_ms": (encoded - prepared) * 1e3,
-            "compress_ms": (compressed - encoded) * 1e3,
-            "model_ms": (acted - compressed) * 1e3,
+            "device": str(current.device),
+            **stages,
         }
         if request.ignored:
             compression["ignored_keys"] = request.ignored
@@ -388,20 +518,139 @@ class ServedPolicy:
             "compression": compression,
         }
 
-    def _encode(self, request: Request):
+    def infer_batch(self, sessions: Sequence[Session], observations: Sequence[Mapping]) -> list:
+        """One model call for each of several robots on one device, run as batches.
+
+        Up to `max_batch` calls form one batch: encoder and compressor ``vmap``-ed over them,
+        then the model once per bucket among them (each robot on its own bucket, so its reply does
+        not depend on the others'), every batch padded to `max_batch` rows.
+
+        Returns:
+          Per robot, in order, `infer`'s reply dict, or the exception its call raised (an
+          `ObservationError` leaves that robot's session unchanged; an error in a batch's
+          computation is every robot's of that batch).
+        """
+        if len(sessions) != len(observations):
+            raise ValueError(f"infer_batch: {len(sessions)} sessions, {len(observations)} obs")
+        if len({id(session) for session in sessions}) != len(sessions):
+            raise ValueError("infer_batch: a session appears twice (its calls are sequential)")
+        if len({session.device for session in sessions}) > 1:
+            raise ValueError("infer_batch: the sessions live on different devices")
+        replies: list = [None] * len(sessions)
+        rows = []
+        for index, (session, obs) in enumerate(zip(sessions, observations, strict=True)):
+            start = time.perf_counter()
+            try:
+                request, text = self._prepare(obs)
+            except ObservationError as error:
+                replies[index] = error
+                continue
+            current = self._current(session, request)
+            rows.append(_Row(index, session, request, text, current, start))
+        for first in range(0, len(rows), self.max_batch):
+            batch = rows[first : first + self.max_batch]
+            try:
+                for index, reply in self._infer_rows(batch):
+                    replies[index] = reply
+            except Exception as error:  # the batch failed as a whole; every robot hears of it
+                for row in batch:
+                    replies[row.index] = error
+        return replies
+
+    def _infer_rows(self, rows: list[_Row]) -> list[tuple[int, dict]]:
+        size = len(rows)
+        padded = rows + [rows[0]] * (self.max_batch - size)  # rows of padding: copies of the first
+        requests = [row.request for row in padded]
+        currents = [row.current for row in padded]
+        params = self._params(currents[0])
+        prepared = time.perf_counter()
+        images = {
+            camera: np.stack([r.images[camera] for r in requests]) for camera in requests[0].images
+        }
+        tokens = models.encode_images(self.spec.model, params, images)
+        tokens = jax.block_until_ready(tokens)
+        encoded = time.perf_counter()
+        depth = tuple(
+            None
+            if view.depth_shape is None
+            else np.stack([self._depth(view, request) for request in requests])
+            for view in self.compressor.views
+        )
+        reduced, states = jax.block_until_ready(
+            _compress_batch(
+                self.compressor,
+                tuple(current.compressor for current in currents),
+                tokens,
+                depth,
+                tuple(current.attention for current in currents),
+                np.stack([current.chunk for current in currents]),
+                np.array([request.carrying for request in requests], np.bool_),
+            )
+        )
+        compressed = time.perf_counter()
+        counts = np.asarray(reduced.num_tokens)[:size]  # one host sync for the whole batch
+        buckets = [select_bucket(int(count), self.buckets) for count in counts]
+        results = {}
+        for bucket in sorted(set(buckets)):
+            picked = [i for i in range(size) if buckets[i] == bucket]
+            order = picked + [picked[0]] * (self.max_batch - len(picked))
+            actions, attention, used = _act_batch(
+                self._act_spec(bucket),
+                params,
+                reduced,
+                np.asarray(order, np.int32),
+                np.stack([padded[i].text[0] for i in order]),
+                np.stack([padded[i].text[1] for i in order]),
+                np.uint32(self.seed),
+                np.array([currents[i].episode for i in order], np.int32),
+                np.array([currents[i].call for i in order], np.int32),
+            )
+            actions, used = np.asarray(actions), np.asarray(used)
+            for j, i in enumerate(picked):
+                results[i] = (actions[j], attention[j], used[j])
+        acted = time.perf_counter()
+        out = []
+        for i, row in enumerate(rows):
+            stages = {
+                "preprocess_ms": (prepared - row.start) * 1e3,
+                "encode_ms": (encoded - prepared) * 1e3,
+                "compress_ms": (compressed - encoded) * 1e3,
+                "model_ms": (acted - compressed) * 1e3,
+                "batch": size,
+            }
+            actions, attention, used = results[i]
+            reply = self._reply(
+                row.session,
+                row.current,
+                row.request,
+                states[i],
+                actions,
+                attention,
+                used,
+                int(counts[i]),
+                buckets[i],
+                (acted - prepared) * 1e3,
+                stages,
+            )
+            out.append((row.index, reply))
+        return out
+
+    def _encode(self, request: Request, params):
         images = {camera: image[None] for camera, image in request.images.items()}
-        return models.encode_images(self.spec.model, self.params, images)
+        return models.encode_images(self.spec.model, params, images)
+
+    @staticmethod
+    def _depth(view, request: Request) -> np.ndarray:
+        if request.depth is None:
+            # A baseline reads no depth, but the frame check wants the primary view's map.
+            return np.zeros(view.depth_shape, np.float32)
+        return request.depth
 
     def _compress(self, session: Session, tokens, request: Request):
-        depth = []
-        for view in self.compressor.views:
-            if view.depth_shape is None:
-                depth.append(None)
-            elif request.depth is None:
-                # A baseline reads no depth, but the frame check wants the primary view's map.
-                depth.append(np.zeros(view.depth_shape, np.float32))
-            else:
-                depth.append(request.depth)
+        depth = [
+            None if view.depth_shape is None else self._depth(view, request)
+            for view in self.compressor.views
+        ]
         return _compress(
             self.compressor,
             session.compressor,
@@ -412,11 +661,11 @@ class ServedPolicy:
             np.bool_(request.carrying),
         )
 
-    def _model_call(self, capacity: int, reduced: Reduced, text, episode: int, call: int):
+    def _model_call(self, capacity: int, reduced: Reduced, text, episode: int, call: int, params):
         text_tokens, text_mask = text
         return _act(
             self._act_spec(capacity),
-            self.params,
+            params,
             reduced,
             text_tokens,
             text_mask,
@@ -468,25 +717,76 @@ class ServedPolicy:
         if mode not in ("all", "first", "none"):
             raise ValueError(f"warmup: 'all', 'first' or 'none', got {mode!r}")
         start = time.perf_counter()
-        compiled = []
+        compiled = set()
         if mode != "none":
-            # A fresh state, a state the compressor returned and a reset: their leaves may be
-            # placed differently (jit re-lowers for that without re-tracing), so run all three.
-            session = self.new_session()
-            for reset in (False, False, True):
-                reply = self.infer(session, {**self.example_observation(), "reset": reset})
-                compiled.append(reply["compression"]["bucket"])
-                if self.first_call_tokens is None:
-                    self.first_call_tokens = reply["compression"]["image_tokens"]
-        if mode == "all":
-            session = self.new_session()
-            request = parse_observation(self.example_observation(), self.observation_spec)
-            text = self.tokenize(request.prompt, None)
-            reduced, _ = self._compress(session, self._encode(request), request)
-            for bucket in sorted(set(self.buckets) - set(compiled)):
-                jax.block_until_ready(self._model_call(bucket, reduced, text, 0, 0))
-                compiled.append(bucket)
-        return {"seconds": time.perf_counter() - start, "buckets": sorted(set(compiled))}
+            # Every device compiles its own executables; they compile side by side.
+            with concurrent.futures.ThreadPoolExecutor(len(self.devices)) as pool:
+                for buckets in pool.map(functools.partial(self._warmup, mode), self.devices):
+                    compiled |= buckets
+        return {"seconds": time.perf_counter() - start, "buckets": sorted(compiled)}
+
+    def _warmup(self, mode: str, device) -> set[int]:
+        """`warmup` on one device: the path clients take (`infer`, or `infer_batch` when
+        ``max_batch > 1``), then the model at the buckets not reached yet."""
+        compiled = set()
+        # A fresh state, a state the compressor returned and a reset: their leaves may be
+        # placed differently (jit re-lowers for that without re-tracing), so run all three.
+        session = self.new_session(device)
+        for reset in (False, False, True):
+            obs = {**self.example_observation(), "reset": reset}
+            if self.max_batch == 1:
+                reply = self.infer(session, obs)
+            else:
+                (reply,) = self.infer_batch([session], [obs])
+                if isinstance(reply, Exception):
+                    raise reply
+            compiled.add(reply["compression"]["bucket"])
+            if self.first_call_tokens is None:
+                self.first_call_tokens = reply["compression"]["image_tokens"]
+        if mode != "all":
+            return compiled
+        session = self.new_session(device)
+        request, text = self._prepare(self.example_observation())
+        params = self._params(session)
+        if self.max_batch == 1:
+            reduced, _ = self._compress(session, self._encode(request, params), request)
+            for bucket in sorted(set(self.buckets) - compiled):
+                jax.block_until_ready(self._model_call(bucket, reduced, text, 0, 0, params))
+                compiled.add(bucket)
+            return compiled
+        # The batched model call at the other buckets: its inputs as `_infer_rows` builds them.
+        batch = self.max_batch
+        stacked = lambda array, dtype=None: np.stack([np.asarray(array, dtype)] * batch)
+        images = {camera: stacked(image) for camera, image in request.images.items()}
+        depth = tuple(
+            None if view.depth_shape is None else stacked(self._depth(view, request))
+            for view in self.compressor.views
+        )
+        reduced, _ = _compress_batch(
+            self.compressor,
+            (session.compressor,) * batch,
+            models.encode_images(self.spec.model, params, images),
+            depth,
+            (session.attention,) * batch,
+            stacked(session.chunk),
+            stacked(request.carrying, np.bool_),
+        )
+        zeros = np.zeros((batch,), np.int32)
+        for bucket in sorted(set(self.buckets) - compiled):
+            out = _act_batch(
+                self._act_spec(bucket),
+                params,
+                reduced,
+                zeros,
+                stacked(text[0]),
+                stacked(text[1]),
+                np.uint32(self.seed),
+                zeros,
+                zeros,
+            )
+            jax.block_until_ready(out)
+            compiled.add(bucket)
+        return compiled
 
     def metadata(self) -> dict:
         """What the server sends on connect (openpi sends its policy metadata dict)."""
@@ -506,6 +806,8 @@ class ServedPolicy:
             "cameras": {key: camera for key, camera in layout.images},
             "depth_key": layout.depth if self.observation_spec.needs_depth else None,
             "norm_stats": self.norm_stats is not None,
+            "devices": len(self.devices),
+            "max_batch": self.max_batch,
             "compression": {
                 "compressor": self.compressor.name,
                 "image_tokens": first,
@@ -578,5 +880,7 @@ def summary_line(policy: ServedPolicy) -> str:
             "image_tokens_full": policy.num_tokens,
             "buckets": list(policy.buckets),
             "checkpoint": policy.source,
+            "devices": [str(device) for device in policy.devices],
+            "max_batch": policy.max_batch,
         }
     )

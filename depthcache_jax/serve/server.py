@@ -15,18 +15,24 @@ The protocol, as openpi's ``WebsocketPolicyServer`` speaks it and ``openpi-clien
 
 Added here: when started with an API key, the handshake needs the header
 ``Authorization: Api-Key <key>`` (what ``WebsocketClientPolicy(api_key=...)`` sends); otherwise
-it is refused with HTTP 401. Each connection is one robot with its own `Session`; model calls of
-all connections run one at a time on one worker thread (serialised, never mixed), so the event
-loop stays free for handshakes, health checks and I/O meanwhile.
+it is refused with HTTP 401. Each connection is one robot with its own `Session`, placed on the
+policy's device with the fewest connected robots. Each device has one worker thread
+that runs its robots' model calls, so the event loop stays free for handshakes, health checks and
+I/O meanwhile, and robots on different devices run at once. On one device the calls run one at a
+time (``max_batch=1``: serialised, never mixed), or the worker takes every call that is waiting,
+up to ``max_batch``, as one `ServedPolicy.infer_batch`: batching comes from robots that call while
+a batch runs, never from holding a call back.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures
 import hmac
 import http
 import logging
+import queue
 import threading
 import time
 import traceback
@@ -42,6 +48,80 @@ from depthcache_jax.serve.policy import ServedPolicy
 logger = logging.getLogger(__name__)
 
 CLOSE_REASON = "Internal server error. Traceback included in previous frame."
+
+
+class DeviceWorker:
+    """One device's thread: runs the model calls of the robots placed on it, batched when
+    ``policy.max_batch > 1`` (up to that many of the calls waiting when it gets to them).
+
+    `submit` and `call` return `concurrent.futures.Future`s (``asyncio.wrap_future`` them).
+    """
+
+    def __init__(self, policy: ServedPolicy, device):
+        self.policy = policy
+        self.device = device
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name=f"depthcache-{device}", daemon=True)
+        self._thread.start()
+
+    def call(self, fn, *args) -> concurrent.futures.Future:
+        """Runs ``fn(*args)`` on this worker (e.g. `ServedPolicy.new_session`)."""
+        future = concurrent.futures.Future()
+        self._queue.put((future, fn, args))
+        return future
+
+    def submit(self, session, obs) -> concurrent.futures.Future:
+        """One robot's call; the future's result is its reply (or the exception it raised)."""
+        future = concurrent.futures.Future()
+        self._queue.put((future, None, (session, obs)))
+        return future
+
+    def stop(self) -> None:
+        self._queue.put(None)
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            future, fn, args = item
+            if fn is not None or self.policy.max_batch == 1:
+                self._settle(future, fn or self.policy.infer, args)
+                continue
+            batch = [(future, *args)]
+            stop = False
+            while len(batch) < self.policy.max_batch:
+                try:
+                    waiting = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if waiting is None:
+                    stop = True
+                    break
+                if waiting[1] is not None:  # not a model call: run it after this batch
+                    self._queue.put(waiting)
+                    break
+                batch.append((waiting[0], *waiting[2]))
+            self._run_batch(batch)
+            if stop:
+                break
+
+    @staticmethod
+    def _settle(future, fn, args) -> None:
+        try:
+            future.set_result(fn(*args))
+        except Exception as error:
+            future.set_exception(error)
+
+    def _run_batch(self, batch) -> None:
+        futures, sessions, observations = zip(*batch, strict=True)
+        try:
+            replies = self.policy.infer_batch(list(sessions), list(observations))
+        except Exception as error:
+            replies = [error] * len(batch)
+        for future, reply in zip(futures, replies, strict=True):
+            if isinstance(reply, Exception):
+                future.set_exception(reply)
+            else:
+                future.set_result(reply)
 
 
 def decode_observation(message) -> dict:
@@ -84,7 +164,8 @@ class PolicyServer:
         self.api_key = api_key or None
         self.port: int | None = None
         self._metadata = msgpack_numpy.packb(policy.metadata())
-        self._executor = concurrent.futures.ThreadPoolExecutor(1, "depthcache-infer")
+        self._workers = {device: DeviceWorker(policy, device) for device in policy.devices}
+        self._connected = collections.Counter()  # robots connected per device (event loop only)
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -107,11 +188,19 @@ class PolicyServer:
         return None
 
     async def _handler(self, websocket) -> None:
-        peer = websocket.remote_address
-        logger.info("connection from %s opened", peer)
-        loop = asyncio.get_running_loop()
+        # A new robot goes to the device with the fewest connected robots (the first on a tie).
+        device = min(self.policy.devices, key=lambda d: self._connected[d])
+        self._connected[device] += 1
         try:
-            session = await loop.run_in_executor(self._executor, self.policy.new_session)
+            await self._serve_robot(websocket, self._workers[device])
+        finally:
+            self._connected[device] -= 1
+
+    async def _serve_robot(self, websocket, worker: DeviceWorker) -> None:
+        peer = websocket.remote_address
+        logger.info("connection from %s opened (robot on %s)", peer, worker.device)
+        try:
+            session = await asyncio.wrap_future(worker.call(self.policy.new_session, worker.device))
             await websocket.send(self._metadata)
         except websockets.ConnectionClosed:
             return
@@ -121,7 +210,7 @@ class PolicyServer:
                 start = time.monotonic()
                 obs = decode_observation(await websocket.recv())
                 infer_start = time.monotonic()
-                reply = await loop.run_in_executor(self._executor, self.policy.infer, session, obs)
+                reply = await asyncio.wrap_future(worker.submit(session, obs))
                 reply["server_timing"] = {"infer_ms": (time.monotonic() - infer_start) * 1e3}
                 if prev_total is not None:
                     reply["server_timing"]["prev_total_ms"] = prev_total * 1e3
@@ -184,4 +273,5 @@ class PolicyServer:
             self._loop.call_soon_threadsafe(self._stop.set)
         if self._thread is not None:
             self._thread.join(10)
-        self._executor.shutdown(wait=False)
+        for worker in self._workers.values():
+            worker.stop()
