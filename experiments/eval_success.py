@@ -206,10 +206,7 @@ def main(argv=None) -> dict:
     }
     tag = re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
     tag += f"_x{mesh.size}" if mesh.size > 1 else ""
-    os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"eval_success_{args.task}_{tag}")
-    with open(stem + ".json", "w") as handle:
-        json.dump(result, handle, indent=2)
     lines = [
         f"# eval_success: {args.task} on {device.device_kind}",
         "",
@@ -232,9 +229,13 @@ def main(argv=None) -> dict:
             f"{r['tokens_per_call_mean']:.1f} | {r['retention_rho']:.3f} | {r['compile_s']:.1f} | "
             f"{r['run_s']:.1f} | {r['episodes_per_s']:.2f} | {r['ms_per_call_per_env']:.2f} |"
         )
-    with open(stem + ".md", "w") as handle:
-        handle.write("\n".join(lines) + "\n")
-    print(f"wrote {stem}.json and {stem}.md")
+    if jax.process_index() == 0:  # several hosts: every process holds the same results
+        os.makedirs(args.out, exist_ok=True)
+        with open(stem + ".json", "w") as handle:
+            json.dump(result, handle, indent=2)
+        with open(stem + ".md", "w") as handle:
+            handle.write("\n".join(lines) + "\n")
+        print(f"wrote {stem}.json and {stem}.md")
     return result
 
 
