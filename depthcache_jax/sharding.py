@@ -32,10 +32,10 @@ so the same code builds one mesh over all hosts; each process passes the same (h
 
 Example:
   >>> mesh = make_mesh(4)                                                     # doctest: +SKIP
-  >>> chunk = default_chunk(6)                                                # 2 on 4 devices
+  >>> chunk = default_chunk(6)                           # doctest: +SKIP (2 on 4 devices)
   >>> run = data_parallel(functools.partial(rollout.rollout, cfg), mesh,      # doctest: +SKIP
   ...                     in_axes=(None, None, 0), chunk=chunk)
-  >>> keys, size = pad_batch(jax.random.split(key, 6), mesh, chunk)           # 8 rows
+  >>> keys, size = pad_batch(jax.random.split(key, 6), mesh, chunk)  # doctest: +SKIP (8 rows)
   >>> out = run(*replicate((params, text), mesh), shard_batch(keys, mesh))    # doctest: +SKIP
   >>> records = unpad(gather(out[1]), size)                                   # doctest: +SKIP
 """
@@ -162,7 +162,7 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
 def data_parallel(
     fn: Callable, mesh: Mesh, in_axes: Sequence[int | None], chunk: int | None = None
 ) -> Callable:
-    """``jit(shard_map(vmap(fn, in_axes)))``: ``fn`` over rows, rows split over ``mesh``.
+    """``jit(shard_map(lax.map(vmap(fn, in_axes))))``: ``fn`` over rows, rows split over ``mesh``.
 
     Args:
       fn: a pure function of one row (static arguments bound, e.g. with `functools.partial`).

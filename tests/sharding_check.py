@@ -4,7 +4,9 @@ XLA reads ``--xla_force_host_platform_device_count`` once, when JAX creates its 
 these checks cannot run in the pytest process (one device by then). Each check prints one line
 ``ok <name> <seconds>``; any failure raises (non-zero exit, traceback on stderr).
 
-Usage: ``python tests/sharding_check.py [eval] [serve]`` (default both).
+Usage: ``python tests/sharding_check.py [placement] [eval] [serve]`` (default all). ``eval``
+starts the single-device reference run in a second process (``--reference PATH``) so that both
+compile at once.
 """
 
 from __future__ import annotations
@@ -28,7 +30,10 @@ from depthcache_jax import xla_flags  # noqa: E402
 
 xla_flags.configure()
 
-import concurrent.futures  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 
 import jax  # noqa: E402
@@ -72,11 +77,8 @@ def check_placement() -> None:
     _ok("placement", start)
 
 
-def check_eval() -> None:
-    """`eval_success --devices 4` equals `--devices 1` bit for bit, padding included."""
-    import eval_success
-
-    start = time.perf_counter()
+def _eval_setup():
+    """The tiny closed loop at 16² (3 calls, 2-call episodes) and 4 seeds."""
     model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
     views = rollout.loop_views(model, 16)
     # One-frame warmup and one-shot merging, so the 2-call episodes already compress.
@@ -88,38 +90,75 @@ def check_eval() -> None:
     )
     params = models.init_params(cfg.model, jax.random.key(0))
     text = rollout.instruction_tokens(cfg)
-    keys = jax.random.split(jax.random.key(7), 4)
-    one, four = sharding.make_mesh(1), sharding.make_mesh(DEVICES)
+    return cfg, params, text, jax.random.split(jax.random.key(7), 4)
 
+
+#: `eval_success.evaluate` keys that may differ between device counts.
+PLACEMENT_KEYS = ("devices", "per_device_batch", "padding_envs", "compile_s", "run_s")
+PLACEMENT_KEYS += ("episodes_per_s", "ms_per_call_per_env")
+
+
+def write_reference(path: str) -> None:
+    """The single-device run (`--reference PATH`): records of the 4 seeds and the summary."""
+    import eval_success
+
+    start = time.perf_counter()
+    cfg, params, text, keys = _eval_setup()
+    records, timing = eval_success.rollout_seeds(
+        cfg, params, text, keys, sharding.make_mesh(1), CHUNK
+    )
+    assert (timing["rows"], timing["per_device"]) == (4, 4), timing  # 2 chunks, one after another
+    summary = eval_success.evaluate(cfg, params, text, 4, 7, sharding.make_mesh(1), CHUNK)
+    summary = {k: v for k, v in summary.items() if k not in PLACEMENT_KEYS}
+    leaves = {
+        jax.tree_util.keystr(p): leaf for p, leaf in jax.tree_util.tree_leaves_with_path(records)
+    }
+    np.savez(path, summary=json.dumps(summary), **leaves)
+    _ok("eval_reference", start)
+
+
+def start_reference() -> tuple[subprocess.Popen, pathlib.Path]:
+    """The single-device run in a second process: its compile runs beside this one's (XLA
+    compiles a program on one core, and tracing holds the GIL)."""
+    path = pathlib.Path(tempfile.mkdtemp(prefix="sharding_check_")) / "reference.npz"
+    process = subprocess.Popen([sys.executable, __file__, "--reference", str(path)])
+    return process, path
+
+
+def check_eval(reference) -> None:
+    """`eval_success --devices 4` equals `--devices 1` bit for bit, padding included."""
+    import eval_success
+
+    start = time.perf_counter()
+    cfg, params, text, keys = _eval_setup()
+    four = sharding.make_mesh(DEVICES)
     # Vmaps of 2: one device runs 2 chunks one after another, each of 4 devices one (4 rows of
-    # padding). The two programs compile concurrently: XLA compiles a module on one core.
-    run = lambda mesh, keys=keys: eval_success.rollout_seeds(cfg, params, text, keys, mesh, CHUNK)
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        (single, single_timing), (split, split_timing) = pool.map(run, (one, four))
-    assert (single_timing["rows"], single_timing["per_device"]) == (4, 4), single_timing
+    # padding).
+    run = lambda keys: eval_success.rollout_seeds(cfg, params, text, keys, four, CHUNK)
+    split, split_timing = run(keys)
     assert (split_timing["rows"], split_timing["per_device"]) == (8, 2), split_timing
+    # 3 seeds: 5 padding rows on 4 devices, the same compiled shape (no new compile).
+    padded, timing = run(keys[:3])
+    assert timing["compile_s"] < 0.5 * split_timing["compile_s"], (timing, split_timing)
+    summary = eval_success.evaluate(cfg, params, text, 4, 7, four, CHUNK)
+
+    process, path = reference
+    assert process.wait(1200) == 0, "the single-device reference run failed"
+    with np.load(path) as saved:
+        single = jax.tree_util.tree_unflatten(
+            jax.tree.structure(split),
+            [saved[jax.tree_util.keystr(p)] for p, _ in jax.tree_util.tree_leaves_with_path(split)],
+        )
+        want_summary = json.loads(str(saved["summary"]))
     assert single.num_tokens.shape == (4, 3), single.num_tokens.shape
     _equal(single, split, "4 seeds on 4 devices vs 1 device")
     assert (single.num_tokens < cfg.num_tokens).any(), "nothing compressed: a weak check"
     assert not np.array_equal(single.actions[0], single.actions[1]), "seeds gave equal episodes"
     _ok("eval_devices_equal", start)
-
-    # 3 seeds: 5 padding rows on 4 devices, the same compiled shape (no new compile).
-    start = time.perf_counter()
-    padded, timing = run(four, keys[:3])
-    assert timing["compile_s"] < 0.5 * split_timing["compile_s"], (timing, split_timing)
     _equal(sharding.unpad(single, 3), padded, "3 seeds padded to 8 rows vs 1 device")
     _ok("eval_padding", start)
-
-    start = time.perf_counter()
-    summaries = [
-        eval_success.evaluate(cfg, params, text, 4, 7, mesh, CHUNK) for mesh in (one, four)
-    ]
-    drop = ("devices", "per_device_batch", "padding_envs", "compile_s", "run_s")
-    drop += ("episodes_per_s", "ms_per_call_per_env")
-    same = [{k: v for k, v in s.items() if k not in drop} for s in summaries]
-    assert same[0] == same[1], summaries
-    assert summaries[1]["devices"] == DEVICES and summaries[1]["padding_envs"] == 4, summaries
+    assert {k: v for k, v in summary.items() if k not in PLACEMENT_KEYS} == want_summary, summary
+    assert summary["devices"] == DEVICES and summary["padding_envs"] == 4, summary
     _ok("eval_summary_equal", start)
 
 
@@ -288,9 +327,25 @@ def check_server(policy, want) -> None:
     _ok("serve_server", start)
 
 
-CHECKS = {"placement": check_placement, "eval": check_eval, "serve": check_serve}
+def main(names) -> None:
+    reference = start_reference() if "eval" in names else None
+    checks = {
+        "placement": check_placement,
+        "eval": lambda: check_eval(reference),
+        "serve": check_serve,
+    }
+    try:
+        for name in names:
+            checks[name]()
+    finally:
+        if reference is not None:
+            reference[0].kill()  # ended already unless a check failed first
+            shutil.rmtree(reference[1].parent, ignore_errors=True)
+
 
 if __name__ == "__main__":
     assert jax.device_count() == DEVICES, jax.devices()
-    for name in sys.argv[1:] or list(CHECKS):
-        CHECKS[name]()
+    if sys.argv[1:2] == ["--reference"]:
+        write_reference(sys.argv[2])
+    else:
+        main(sys.argv[1:] or ["placement", "eval", "serve"])
