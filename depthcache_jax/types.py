@@ -37,7 +37,9 @@ class Frame:
     """One control step's input to a compressor.
 
     Attributes:
-      tokens: tuple, one ``[N_v, D]`` float array per view in camera order.
+      tokens: tuple, one ``[N_v, D]`` float array per view in camera order. A token with a NaN or
+        inf entry is allowed: every compressor replaces it, never merges it and counts it
+        (`Reduced.num_nonfinite`; see `depthcache_jax.sanitize`).
       depth: tuple, one ``[H, W]`` metric depth map per view (metres, z-depth) at pixel resolution, or
         ``None`` for an auxiliary view without depth. Invalid pixels (0, negative, NaN, inf) are
         allowed and treated as holes.
@@ -74,6 +76,9 @@ class Reduced:
       assignment: ``[N]`` int32, for each input patch the slot of the output token it belongs to
         (the merge topology, for visualisation and checks); -1 for a patch a dropping compressor
         removed.
+      num_nonfinite: int32 scalar, input tokens of this frame with a NaN or inf entry. Each was
+        replaced by the mean of its view's finite tokens and is its own output token (never merged;
+        see `depthcache_jax.sanitize`).
     """
 
     tokens: jax.Array
@@ -82,6 +87,7 @@ class Reduced:
     sizes: jax.Array
     num_tokens: jax.Array
     assignment: jax.Array
+    num_nonfinite: jax.Array
 
 
 @struct.dataclass
@@ -117,6 +123,8 @@ class CacheState:
         chunk seen); 0 (neutral, what an all-zero start-of-episode chunk carries) before any.
       reinit_count: int32 scalar, re-initializations so far (saturating; diagnostics).
       restore_count: int32 scalar, region restores so far (saturating; diagnostics).
+      nonfinite_count: int32 scalar, non-finite input tokens seen so far, all views (saturating;
+        diagnostics; see `depthcache_jax.sanitize`).
     """
 
     phase: jax.Array
@@ -142,6 +150,7 @@ class CacheState:
     aux_gripper: jax.Array
     reinit_count: jax.Array
     restore_count: jax.Array
+    nonfinite_count: jax.Array
 
 
 # ---- trace-time validation -------------------------------------------------------------------------
@@ -225,15 +234,26 @@ def check_frame(cfg: DepthCacheConfig, frame: Frame, action_dim: int | None = No
 def check_state(expected: Any, state: Any, name: str = "state") -> None:
     """Checks that ``state`` has the tree structure, shapes and dtypes of ``expected``.
 
-    ``expected`` is typically ``jax.eval_shape(functools.partial(init, cfg))``. Errors name the key path.
+    ``expected`` is typically ``jax.eval_shape(functools.partial(init, cfg))``. Errors name the key
+    path, the expected and the actual shape or dtype. Every compressor's ``step`` calls this at
+    trace time (free at run time), so a state from another config (grid, ``num_regions``, history
+    length), a leaf of another dtype, or a batched state given to an unbatched step fail here
+    instead of deep inside ``lax.cond``.
     """
+    hint = "; build the state with init() of the same config (a batched state needs jax.vmap)"
     expected_leaves, expected_tree = jax.tree_util.tree_flatten_with_path(expected)
     leaves, tree = jax.tree_util.tree_flatten_with_path(state)
     if expected_tree != tree:
-        raise ValueError(f"{name}: tree structure differs from init's: {tree} vs {expected_tree}")
+        raise ValueError(
+            f"{name}: expected the tree of init's {type(expected).__name__}, got a "
+            f"{type(state).__name__} with another structure: {tree} vs {expected_tree}{hint}"
+        )
     for (path, want), (_, got) in zip(expected_leaves, leaves, strict=True):
         key = name + jax.tree_util.keystr(path)
         if tuple(want.shape) != tuple(np.shape(got)):
-            raise _shape_error(key, tuple(want.shape), tuple(np.shape(got)))
-        if np.dtype(want.dtype) != np.dtype(got.dtype):
-            raise _shape_error(key, np.dtype(want.dtype), np.dtype(got.dtype), what="dtype")
+            raise ValueError(
+                f"{key}: expected shape {tuple(want.shape)}, got {tuple(np.shape(got))}{hint}"
+            )
+        got_dtype = np.dtype(getattr(got, "dtype", None) or np.asarray(got).dtype)
+        if np.dtype(want.dtype) != got_dtype:
+            raise ValueError(f"{key}: expected dtype {np.dtype(want.dtype)}, got {got_dtype}{hint}")

@@ -1,28 +1,36 @@
 """cache.init/step: the state transitions of Sec. III as properties, on a small layout.
 
 Layout (tests/core_helpers.py): primary 4x4 patches with 16x16 depth, a 4x4 wrist view without
-depth, tokens of width 8. N = 5 warmup frames, W = 5, K = 3.
+depth, tokens of width 8. N = 5 warmup frames, W = 5, K = 3. The counts of the stages are checked
+on pi0.5's 16x16 grid (`wide_config`), where most patches are free and partition, eq. (1) and
+eq. (2) move dozens of tokens, against the NumPy reference of tests/core_reference.py.
 """
 
+import dataclasses
 import functools
 
 import chex
+import core_reference as ref
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from core_helpers import (
     attention_on,
+    blob_attention,
     grasp_chunk,
     make_frame,
     scene_depth,
     small_config,
     transit_chunk,
+    wide_config,
+    wide_scene_depth,
 )
 from hypothesis import given
 from hypothesis import strategies as st
 
 import depthcache_jax as dc
+from depthcache_jax import compressors
 from depthcache_jax.types import AUX_FULL, AUX_MERGE, MERGING, PROTECTED, WARMUP
 
 CFG = small_config()
@@ -108,14 +116,16 @@ def test_token_count_follows_eq2_through_the_window():
 def test_protected_patches_are_attention_and_edges():
     depth = scene_depth()
     frames = static_episode(
-        CFG, CFG.warmup_frames, attention=attention_on(CFG, [0, 1]), depth=depth
+        CFG, CFG.warmup_frames, attention=attention_on(CFG, [12, 15]), depth=depth
     )
     state = run(CFG, frames)[-1][1]
     protected = np.asarray(state.protected)
-    assert protected[[0, 1]].all(), "P_att"
-    # The 0.5 m box (pixel rows 8-11, cols 0-3) is patch (2, 0); its outline is a depth edge.
-    edge_patches = {4 * 2 + 0, 4 * 3 + 0, 4 * 2 + 1, 4 * 1 + 0}
-    assert protected[list(edge_patches & {8})].all(), "P_edge"
+    # By hand: the wall/table border (pixel rows 3|4) marks patch rows 0 and 1; the 0.5 m box
+    # (pixel rows 8-11, cols 0-3) is patch 8, its outline also marks 4, 9 and 12 (4-neighbours).
+    edges = {*range(8), 8, 9, 12}
+    attended = {12, 15}
+    assert set(np.flatnonzero(protected).tolist()) == edges | attended
+    assert set(np.flatnonzero(state.attention_protected).tolist()) == attended
     assert (np.asarray(state.region)[protected] == PROTECTED).all()
     assert (np.asarray(state.region)[~protected] >= 0).all()
 
@@ -306,6 +316,65 @@ def test_step_keeps_state_structure_and_dtypes():
     dc.types.check_state(expected, state)
 
 
+# ---- pi0.5's 16x16 grid: the stages' counts against the NumPy reference ------------------------
+
+WIDE = wide_config()
+WIDE_P = WIDE.primary.num_patches
+WIDE_STEPS = WIDE.warmup_frames + WIDE.merge_window + 1
+
+
+@pytest.fixture(scope="module")
+def wide_run():
+    """A static tabletop on the 16x16 grid with blob attention; every step's (frame, out, state)."""
+    rng = np.random.default_rng(11)
+    depth = wide_scene_depth()
+    frames = [make_frame(WIDE, rng, depth, blob_attention(WIDE, rng)) for _ in range(WIDE_STEPS)]
+    return [(frame, *out) for frame, out in zip(frames, run(WIDE, frames), strict=True)]
+
+
+def _wide_reference(frames):
+    grid = WIDE.primary.grid
+    depth, known = ref.patch_depth(wide_scene_depth(), grid)
+    edges = known & (ref.edge_strength(wide_scene_depth(), grid) > WIDE.edge_threshold)
+    attention = sum(np.asarray(f.attention)[:WIDE_P] for f in frames[: WIDE.warmup_frames])
+    attended = ref.attention_protected(attention)
+    region, _, target = ref.partition(WIDE, depth, known, edges | attended)
+    return edges, attended, region, target
+
+
+def test_wide_scene_protection_and_regions_match_reference(wide_run):
+    frames = [frame for frame, _, _ in wide_run]
+    edges, attended, region, target = _wide_reference(frames)
+    # By hand (core_helpers.wide_scene_depth): 32 patches on the wall/table border, 28 around the
+    # box; the blob's μ + σ set is 29 patches, 7 of them not already edges (μ alone: 62 and 34).
+    assert edges.sum() == 60 and attended.sum() == 29 and (edges | attended).sum() == 67
+    state = wide_run[WIDE.warmup_frames - 1][2]
+    assert int(state.phase) == MERGING
+    np.testing.assert_array_equal(state.attention_protected, attended)
+    np.testing.assert_array_equal(state.protected, edges | attended)
+    np.testing.assert_array_equal(state.region, region)
+    # 187 free patches of known depth in three regions (near table, far table, wall) and the two
+    # hole patches at r_min: 51 merges at convergence.
+    assert np.bincount(region[region >= 0]).tolist() == [81, 74, 32, 2]
+    assert target.tolist() == [8, 21, 22, 0]
+    np.testing.assert_array_equal(state.region_target, target)
+
+
+def test_wide_scene_merges_follow_eq2(wide_run):
+    frames = [frame for frame, _, _ in wide_run]
+    target = _wide_reference(frames)[3]
+    counts = []
+    for t in range(1, WIDE_STEPS - WIDE.warmup_frames + 1):
+        frame, reduced, state = wide_run[WIDE.warmup_frames - 1 + t]
+        merges = ref.scheduled(target, t, WIDE.merge_window)
+        np.testing.assert_array_equal(state.region_merged, merges, err_msg=f"frame t0+{t}")
+        counts.append(primary_count(reduced, WIDE))
+        check_invariants(WIDE, frame, reduced, state)
+    # ⌊p·m_k/5⌋ summed over the regions for p = 1 .. 5, then held.
+    assert counts == [256 - 9, 256 - 19, 256 - 29, 256 - 39, 256 - 51, 256 - 51]
+    assert int(wide_run[-1][1].num_tokens) == 256 - 51 + 256, "wrist at full view"
+
+
 # ---- ablation switches: each removes exactly its mechanism ---------------------------------------
 
 
@@ -322,7 +391,18 @@ def test_no_protection_merges_attended_and_edge_patches():
     state = _converged(cfg, attention_on(cfg, [0, 1]))
     assert not np.asarray(state.protected).any()
     assert np.asarray(state.attention_protected)[[0, 1]].all(), "P_att still drives eq. (4)"
-    assert (np.asarray(state.region) >= 0).all()
+    depth, known = ref.patch_depth(scene_depth(), CFG.primary.grid)
+    want_region, _, want_target = ref.partition(cfg, depth, known, np.zeros(P, bool))
+    np.testing.assert_array_equal(state.region, want_region)
+    np.testing.assert_array_equal(state.region_merged, want_target)
+    # The wall row (patches 0-3) is all P_edge in the full run, and 0, 1 are P_att. Here it is the
+    # far region and merges ⌊0.7·4⌋ = 2 tokens: its bipartite sources are patches 0 and 2, so both
+    # merge into a destination (1 or 3).
+    assert np.flatnonzero(want_region == 2).tolist() == [0, 1, 2, 3]
+    assert want_target[2] == 2
+    assignment = np.asarray(state.assignment)
+    assert assignment[0] in (1, 3) and assignment[2] in (1, 3), assignment[:4]
+    assert len(np.unique(assignment)) == P - want_target.sum()
 
 
 def test_no_progressive_merges_in_one_shot():
@@ -422,3 +502,92 @@ def test_bad_shapes_fail_at_trace_time_naming_the_field(change, field, expected,
         jax.eval_shape(functools.partial(dc.step, CFG), dc.init(CFG), frame)
     message = str(error.value)
     assert field in message and expected in message and actual in message, message
+
+
+def _cast(state, field, dtype):
+    return state.replace(**{field: getattr(state, field).astype(dtype)})
+
+
+@pytest.mark.parametrize(
+    ("make_state", "field", "expected", "actual"),
+    [
+        # A state of another grid (2x2 primary: 4 patches instead of 16).
+        (
+            lambda: dc.init(
+                CFG.replace(views=(dataclasses.replace(CFG.views[0], grid=(2, 2)), CFG.views[1]))
+            ),
+            "state.attention_sum",
+            "(16,)",
+            "(4,)",
+        ),
+        (lambda: dc.init(CFG.replace(num_regions=2)), "state.region_depth", "(4,)", "(3,)"),
+        (lambda: dc.init(CFG.replace(history_len=3)), "state.depth_history", "(5, 16)", "(3, 16)"),
+        (
+            lambda: _cast(dc.init(CFG), "aux_gripper", jnp.float16),
+            "state.aux_gripper",
+            "float32",
+            "float16",
+        ),
+        (lambda: _cast(dc.init(CFG), "phase", jnp.float32), "state.phase", "int32", "float32"),
+        (
+            lambda: jax.tree.map(lambda x: jnp.stack([x, x]), dc.init(CFG)),
+            "state.phase",
+            "()",
+            "(2,)",
+        ),
+        (lambda: compressors.get("identity").init(), "state", "CacheState", "CounterState"),
+    ],
+)
+def test_foreign_state_fails_at_trace_time_naming_the_field(make_state, field, expected, actual):
+    frame = static_episode(CFG, 1)[0]
+    with pytest.raises(ValueError) as error:
+        jax.eval_shape(functools.partial(dc.step, CFG), make_state(), frame)
+    message = str(error.value)
+    assert message.startswith(field) and expected in message and actual in message, message
+
+
+# ---- non-finite tokens (depthcache_jax.sanitize) ----------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["member", "representative"])
+def test_a_nonfinite_token_is_never_merged_and_leaves_no_trace(which):
+    """Converged (no merges left to add), wrist in Merge: one NaN entry in a merged primary patch
+    and an inf wrist token. The NaN patch leaves its group for this frame (its own token, holding
+    the mean of the view's finite tokens), the rest of the group is the mean of its finite members,
+    the wrist stays merged, and the next state is the clean run's but for the counter."""
+    steps = CFG.warmup_frames + CFG.merge_window + 1
+    frames = static_episode(CFG, steps, actions=transit_chunk(CFG))
+    clean = run(CFG, frames)
+    reduced, state = clean[-1]
+    before = clean[-2][1]
+    assignment = np.asarray(before.assignment)
+    np.testing.assert_array_equal(state.assignment, assignment)  # converged
+    sizes = np.bincount(assignment, minlength=P)
+    rep = int(np.flatnonzero(sizes >= 2)[0])
+    members = np.flatnonzero(assignment == rep)
+    bad = rep if which == "representative" else int(members[members != rep][0])
+    tokens = [np.array(t) for t in frames[-1].tokens]
+    tokens[0][bad, 3] = np.nan
+    tokens[1][5, :] = np.inf
+    broken = frames[-1].replace(tokens=tuple(jnp.asarray(t) for t in tokens))
+    out, after = jitted(CFG)(before, broken)
+
+    assert int(out.num_nonfinite) == 2 and int(after.nonfinite_count) == 2
+    assert np.isfinite(np.asarray(out.tokens)).all()
+    assert int(out.num_tokens) == int(reduced.num_tokens) + 1  # only the NaN patch split out
+    out_assignment, out_sizes = np.asarray(out.assignment), np.asarray(out.sizes)
+    finite = np.delete(tokens[0], bad, axis=0)
+    assert out_assignment[bad] == bad and out_sizes[bad] == 1
+    np.testing.assert_allclose(out.tokens[bad], finite.mean(0), rtol=1e-5, atol=1e-6)
+    rest = members[members != bad]
+    slot = int(out_assignment[rest[0]])
+    assert slot == (rep if which == "member" else rest.min())
+    np.testing.assert_array_equal(out_assignment[rest], slot)
+    np.testing.assert_allclose(out.tokens[slot], tokens[0][rest].mean(0), rtol=1e-5, atol=1e-6)
+    # Wrist: still the Merge state's count; the inf token is its own token.
+    wrist = slice(CFG.view_offsets[1], None)
+    assert int(after.aux_mode) == AUX_MERGE
+    assert int(np.asarray(out.mask)[wrist].sum()) == int(np.asarray(reduced.mask)[wrist].sum())
+    assert out_assignment[CFG.view_offsets[1] + 5] == CFG.view_offsets[1] + 5
+    # No trace in the carried state.
+    chex.assert_trees_all_equal(after.replace(nonfinite_count=state.nonfinite_count), state)

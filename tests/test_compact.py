@@ -32,6 +32,8 @@ def test_compact_keeps_every_valid_token_in_raster_order(seed, extra):
     np.testing.assert_array_equal(np.asarray(tokens)[:count], np.asarray(reduced.tokens)[valid])
     assert not np.asarray(mask)[count:].any()
     assert (np.asarray(tokens)[count:] == 0).all()
+    # Padding repeats the last valid position (a cumsum-style rule is unaffected).
+    np.testing.assert_array_equal(np.asarray(positions)[count:], valid[-1])
 
 
 @given(st.integers(0, 2**31 - 1), st.integers(1, 6))
@@ -49,6 +51,9 @@ def test_overflow_folds_into_the_last_slot_without_losing_mass(seed, short):
     ].sum()
     np.testing.assert_allclose(np.asarray(tokens)[-1], folded, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(tokens)[:-1], valid_tokens[: capacity - 1])
+    # Every slot's position, the last included: the folded slot keeps its first token's position.
+    valid = np.flatnonzero(np.asarray(reduced.mask))
+    np.testing.assert_array_equal(np.asarray(positions), valid[:capacity])
 
 
 def test_compact_is_jittable_with_static_capacity():
@@ -69,3 +74,16 @@ def test_bad_capacity_and_buckets():
     assert select_bucket(512, buckets) == 512
     with pytest.raises(ValueError, match="largest bucket"):
         select_bucket(513, buckets)
+
+
+def test_bad_bucket_arguments_say_what_is_wrong():
+    with pytest.raises(ValueError, match="select_bucket: buckets must be ints >= 1"):
+        select_bucket(10, [])
+    with pytest.raises(ValueError, match="select_bucket: buckets"):
+        select_bucket(10, [16.0, 32])
+    with pytest.raises(ValueError, match="exceed the largest bucket 32"):
+        select_bucket(40, [16, 32])
+    with pytest.raises(ValueError, match="make_buckets: total"):
+        make_buckets(0)
+    with pytest.raises(ValueError, match="make_buckets: sizes"):
+        make_buckets(512, (0.5, 1.5))

@@ -8,15 +8,18 @@ with one ρ keep the same number of tokens and comparisons are at matched ρ.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
-from depthcache_jax.config import ViewSpec
-from depthcache_jax.types import Frame, Reduced, check_frame
+from depthcache_jax.config import ViewSpec, check_float
+from depthcache_jax.types import Frame, Reduced, check_frame, check_state
 
 # Compressor kinds (`Compressor.kind`): which invariants of `Reduced` hold.
 MERGE = "merge"  # every patch is represented: valid sizes of a view sum to its patch count
@@ -45,20 +48,23 @@ def kept_count(num_patches: int, retention: float) -> int:
     return min(num_patches, max(1, math.ceil(retention * num_patches - 1e-9)))
 
 
-def check_views(owner: str, views: tuple[ViewSpec, ...]) -> None:
-    """Static validation of a baseline config's ``views`` (raises naming ``owner``)."""
-    if not isinstance(views, tuple) or not views:
+def check_views(owner: str, views: tuple[ViewSpec, ...]) -> tuple[ViewSpec, ...]:
+    """Static validation of a baseline config's ``views`` (raises naming ``owner``); returns them
+    as a tuple (a list is accepted and converted, so the config stays hashable)."""
+    if isinstance(views, list):
+        views = tuple(views)
+    if not isinstance(views, tuple) or not views or not all(isinstance(v, ViewSpec) for v in views):
         raise ValueError(f"{owner}.views: expected a non-empty tuple of ViewSpec, got {views!r}")
     if len({v.name for v in views}) != len(views):
         raise ValueError(f"{owner}.views: view names must be unique")
     if len({v.token_dim for v in views}) != 1:
         raise ValueError(f"{owner}.views: all views need one token_dim")
+    return views
 
 
-def check_retention(owner: str, retention: float) -> None:
-    """Static validation of a retention ρ ∈ (0, 1] (raises naming ``owner``)."""
-    if not 0.0 < retention <= 1.0:
-        raise ValueError(f"{owner}.retention must be in (0, 1], got {retention}")
+def check_retention(owner: str, retention: float) -> float:
+    """Static validation of a retention ρ ∈ (0, 1] (raises naming ``owner``); returns a float."""
+    return check_float(owner, "retention", retention, 0.0, 1.0, low_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +85,18 @@ class _FrameSpec:
 def check_views_frame(views: tuple[ViewSpec, ...], frame: Frame) -> None:
     """Trace-time check of ``frame`` against ``views`` (same errors as `types.check_frame`)."""
     check_frame(_FrameSpec(views), frame, action_dim=0)
+
+
+@functools.cache
+def _state_spec(init_fn: Callable[[Any], Any], config: Any) -> Any:
+    return jax.eval_shape(functools.partial(init_fn, config))
+
+
+def check_compressor_state(init_fn: Callable[[Any], Any], config: Any, state: Any) -> None:
+    """Trace-time check of ``state`` against ``init_fn(config)``'s tree, shapes and dtypes
+    (`types.check_state`): a state of another compressor, config or batch size fails naming the
+    field."""
+    check_state(_state_spec(init_fn, config), state)
 
 
 def bump(counter: Int[Array, ""]) -> Int[Array, ""]:
@@ -108,7 +126,9 @@ def identity_assignment(view: ViewSpec) -> Int[Array, " N_v"]:
 
 
 def drop_reduced(
-    tokens: tuple[Float[Array, "N_v D"], ...], keep: tuple[Bool[Array, " N_v"], ...]
+    tokens: tuple[Float[Array, "N_v D"], ...],
+    keep: tuple[Bool[Array, " N_v"], ...],
+    num_nonfinite: Int[Array, ""] | int = 0,
 ) -> Reduced:
     """A drop-kind `Reduced`: kept patches pass unchanged, dropped patches vanish.
 
@@ -132,4 +152,5 @@ def drop_reduced(
         sizes=mask.astype(jnp.int32),
         num_tokens=mask.sum().astype(jnp.int32),
         assignment=jnp.where(mask, slots, DROPPED).astype(jnp.int32),
+        num_nonfinite=jnp.asarray(num_nonfinite, jnp.int32),
     )

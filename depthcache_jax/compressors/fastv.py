@@ -36,7 +36,7 @@ from depthcache_jax.compressors.common import (
     check_views,
     kept_count,
 )
-from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.config import ViewSpec, check_int, pi05_views, set_fields
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -57,10 +57,9 @@ class FastVConfig:
     prune_layer: int = 2
 
     def __post_init__(self):
-        check_views("FastVConfig", self.views)
-        check_retention("FastVConfig", self.retention)
-        if self.prune_layer < 1:
-            raise ValueError(f"FastVConfig.prune_layer must be >= 1, got {self.prune_layer}")
+        set_fields(self, views=check_views("FastVConfig", self.views))
+        set_fields(self, retention=check_retention("FastVConfig", self.retention))
+        set_fields(self, prune_layer=check_int("FastVConfig", "prune_layer", self.prune_layer, 1))
 
     @property
     def num_image_tokens(self) -> int:
@@ -86,6 +85,31 @@ class FastVConfig:
 
         count = self.num_image_tokens if num_image_tokens is None else num_image_tokens
         return FastVPrune(layer=self.prune_layer, keep=self.keep_for(count))
+
+
+def fit_prune_layer(config: FastVConfig, depth: int) -> tuple[FastVConfig, str | None]:
+    """``config`` with K clipped to a ``depth``-layer language model, and a note when it changed.
+
+    FastV needs ``1 <= K < depth`` (at least one layer after the cut). FastV's K = 2 does not exist
+    in a 2-layer model (the tiny CPU config): there the last layer that still leaves a pruned layer,
+    ``depth − 1``, is used.
+
+    >>> fit_prune_layer(FastVConfig(), 2)[0].prune_layer
+    1
+
+    Raises:
+      ValueError: if ``depth < 2`` (no layer is left to prune in).
+    """
+    if depth < 2:
+        raise ValueError(f"FastV needs a language model of >= 2 layers to prune in, got {depth}")
+    if config.prune_layer < depth:
+        return config, None
+    layer = depth - 1
+    note = (
+        f"FastV prune_layer {config.prune_layer} does not exist in a {depth}-layer language "
+        f"model: pruning after layer {layer} instead"
+    )
+    return dataclasses.replace(config, prune_layer=layer), note
 
 
 def keep_mask(scores: Float[Array, " N"], keep: int) -> Bool[Array, " N"]:

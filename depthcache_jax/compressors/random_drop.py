@@ -17,13 +17,15 @@ from flax import struct
 
 from depthcache_jax.compressors.common import (
     bump,
+    check_compressor_state,
     check_retention,
     check_views,
     check_views_frame,
     drop_reduced,
     kept_count,
 )
-from depthcache_jax.config import ViewSpec, pi05_views
+from depthcache_jax.config import ViewSpec, check_int, pi05_views, set_fields
+from depthcache_jax.sanitize import sanitize_views
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -42,8 +44,9 @@ class RandomDropConfig:
     seed: int = 0
 
     def __post_init__(self):
-        check_views("RandomDropConfig", self.views)
-        check_retention("RandomDropConfig", self.retention)
+        set_fields(self, views=check_views("RandomDropConfig", self.views))
+        set_fields(self, retention=check_retention("RandomDropConfig", self.retention))
+        set_fields(self, seed=check_int("RandomDropConfig", "seed", self.seed))
 
     def keep_per_view(self) -> tuple[int, ...]:
         """Tokens each view keeps, ``⌈ρ·N_v⌉``."""
@@ -80,6 +83,7 @@ def step(
 ) -> tuple[Reduced, RandomDropState]:
     """Keep ``⌈ρ·N_v⌉`` uniformly random tokens per view (a fresh subset each frame)."""
     check_views_frame(config.views, frame)
+    check_compressor_state(init, config, state)
     key, draw = jax.random.split(state.key)
     keep = []
     for index, (view, count) in enumerate(zip(config.views, config.keep_per_view())):
@@ -87,5 +91,6 @@ def step(
         noise = jax.random.uniform(jax.random.fold_in(draw, index), (view.num_patches,))
         rank = jnp.argsort(jnp.argsort(noise))
         keep.append(rank < count)
-    reduced = drop_reduced(tuple(frame.tokens), tuple(keep))
+    tokens, _, num_bad = sanitize_views(tuple(frame.tokens))
+    reduced = drop_reduced(tokens, tuple(keep), num_nonfinite=num_bad)
     return reduced, RandomDropState(key=key, frame=bump(state.frame))
