@@ -48,7 +48,6 @@ import dataclasses
 import functools
 import json
 import pathlib
-import re
 import sys
 import time
 
@@ -63,7 +62,7 @@ import numpy as np  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import provenance  # noqa: E402
+from common import device_tag, provenance  # noqa: E402
 
 from depthcache_jax import compressors, deploy, models, rollout, sim  # noqa: E402
 from depthcache_jax.compact import make_buckets, select_bucket  # noqa: E402
@@ -322,11 +321,7 @@ def main(argv=None):
     num_tokens = probe.num_tokens
     buckets = make_buckets(num_tokens)
     device = jax.devices()[0]
-    slug = (
-        "cpu"
-        if device.platform == "cpu"
-        else re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
-    )
+    slug = device_tag(device)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"bench_latency_{slug}{'_small' if args.small else ''}"

@@ -40,7 +40,6 @@ import argparse
 import functools
 import json
 import pathlib
-import re
 import sys
 import time
 
@@ -50,7 +49,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from common import provenance  # noqa: E402
+from common import device_tag, provenance  # noqa: E402
 
 from depthcache_jax import models  # noqa: E402
 from depthcache_jax.models import fast, pi05  # noqa: E402
@@ -239,11 +238,7 @@ class Bench:
         self.rows, self.compare, self.skipped, self.setup = [], [], [], {}
         self.start = time.perf_counter()
         device = jax.devices()[0]
-        slug = (
-            "cpu"
-            if device.platform == "cpu"
-            else re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
-        )
+        slug = device_tag(device)
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         self.stem = out / (("bench_model_small_" if args.small else "bench_model_") + slug)

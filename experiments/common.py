@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -30,6 +32,27 @@ def git_commit(*paths: str) -> str:
         return (commit + ("+dirty" if dirty else "")) or "unknown"
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def device_tag(device=None) -> str:
+    """The device as a file-name slug (``cpu``, ``nvidia_h100_80gb_hbm3``) for result files."""
+    device = jax.devices()[0] if device is None else device
+    if device.platform == "cpu":
+        return "cpu"
+    return re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
+
+
+def write_results(stem: str, result: dict, lines: list[str]) -> None:
+    """``<stem>.json`` (``result``) and ``<stem>.md`` (``lines``), on process 0 only: with several
+    hosts every process holds the same results."""
+    if jax.process_index() != 0:
+        return
+    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
+    with open(stem + ".json", "w") as handle:
+        json.dump(result, handle, indent=2)
+    with open(stem + ".md", "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    print(f"wrote {stem}.json and {stem}.md")
 
 
 def provenance() -> dict:

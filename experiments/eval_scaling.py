@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import pathlib
-import re
 import sys
 
 from depthcache_jax import xla_flags  # noqa: E402
@@ -35,7 +33,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import eval_success  # noqa: E402
-from common import git_commit  # noqa: E402
+from common import device_tag, git_commit, write_results  # noqa: E402
 
 from depthcache_jax import compressors, sim  # noqa: E402
 
@@ -92,7 +90,7 @@ def main(argv=None) -> dict:
         "jax_version": jax.__version__,
         "rows": rows,
     }
-    tag = re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
+    tag = device_tag(device)
     stem = os.path.join(args.out, f"eval_scaling_{tag}")
     eps = " | ".join(f"eps {n}" for n in counts)
     eff = " | ".join(f"eff {n}" for n in counts)
@@ -117,12 +115,7 @@ def main(argv=None) -> dict:
             + " | ".join(f"{row['efficiency'][n]:.2f}" for n in counts)
             + f" | {'yes' if row['same_across_devices'] else 'NO'} |"
         )
-    if jax.process_index() == 0:  # every process holds the same results
-        with open(stem + ".json", "w") as handle:
-            json.dump(result, handle, indent=2)
-        with open(stem + ".md", "w") as handle:
-            handle.write("\n".join(lines) + "\n")
-        print(f"wrote {stem}.json and {stem}.md")
+    write_results(stem, result, lines)
     return result
 
 

@@ -29,10 +29,8 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import pathlib
-import re
 import sys
 import time
 
@@ -49,7 +47,7 @@ sys.path.insert(0, str(ROOT))
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
 
-from common import git_commit  # noqa: E402
+from common import device_tag, git_commit, write_results  # noqa: E402
 
 from depthcache_jax import compressors, rollout, sharding  # noqa: E402
 from depthcache_jax.cli import parse_overrides, resolve_loop  # noqa: E402
@@ -204,7 +202,7 @@ def main(argv=None) -> dict:
         "num_tokens_total": base.num_tokens,
         "results": results,
     }
-    tag = re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
+    tag = device_tag(device)
     tag += f"_x{mesh.size}" if mesh.size > 1 else ""
     stem = os.path.join(args.out, f"eval_success_{args.task}_{tag}")
     lines = [
@@ -229,13 +227,7 @@ def main(argv=None) -> dict:
             f"{r['tokens_per_call_mean']:.1f} | {r['retention_rho']:.3f} | {r['compile_s']:.1f} | "
             f"{r['run_s']:.1f} | {r['episodes_per_s']:.2f} | {r['ms_per_call_per_env']:.2f} |"
         )
-    if jax.process_index() == 0:  # several hosts: every process holds the same results
-        os.makedirs(args.out, exist_ok=True)
-        with open(stem + ".json", "w") as handle:
-            json.dump(result, handle, indent=2)
-        with open(stem + ".md", "w") as handle:
-            handle.write("\n".join(lines) + "\n")
-        print(f"wrote {stem}.json and {stem}.md")
+    write_results(stem, result, lines)
     return result
 
 
