@@ -250,7 +250,8 @@ def make_collector(bank: TaskBank, model, *, execute: int, num_calls: int):
             # alignment tolerance, and the expert itself then never grasps.
             gate_key, noise_key = jax.random.split(noise_key)
             offset = action_noise * jax.random.normal(noise_key, (SIM_ACTION_DIM,))
-            offset = offset * jnp.asarray([1, 1, 1, 0, 0, 1, 0], jnp.float32)  # no roll/pitch/grip
+            # xyz only: the expert holds roll, pitch and yaw, and grip is a decision, not a drift
+            offset = offset * jnp.asarray([1, 1, 1, 0, 0, 0, 0], jnp.float32)
             offset = offset * (jax.random.uniform(gate_key) < NOISY_CALLS)
             executed = jnp.clip(executed + offset, -1.0, 1.0)
 

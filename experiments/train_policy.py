@@ -20,6 +20,12 @@ Run (GPU machine; ≈ 8 minutes; writes the checkpoint as one .tar under --archi
 
     python experiments/train_policy.py --archive $OUT/policy_small.tar
 
+Continue from an earlier run's checkpoint (one GPU command is ≤ 10 minutes, so longer training
+is several commands; ``--init`` takes the checkpoint directory or the ``.tar`` it came back as; the
+optimiser state and the dataset start afresh)::
+
+    python experiments/train_policy.py --init policy_small.tar --rounds 0.3:0.1:2000,0:0:2000
+
 CPU smoke run (tiny model, seconds; the policy is not meant to succeed)::
 
     python experiments/train_policy.py --small --out /tmp/policy
@@ -55,6 +61,23 @@ from common import provenance  # noqa: E402
 from depthcache_jax import models, sim, training  # noqa: E402
 
 DEFAULT_ROUNDS = "1:0.3:1500,0.7:0.15:1200,0.4:0.1:1200,0.2:0.05:1200,0:0:1400"
+
+
+def load_initial(path: str, model) -> dict:
+    """float32 params of the checkpoint at ``path``: a checkpoint directory, or a ``.tar`` holding
+    one (as `main` writes under ``--archive``), unpacked into a temporary directory."""
+    import tempfile
+
+    path = pathlib.Path(path)
+    if path.suffix == ".tar":
+        target = pathlib.Path(tempfile.mkdtemp(prefix="policy_init_"))
+        with tarfile.open(path) as archive:
+            archive.extractall(target, filter="data")
+        dirs = [d for d in target.iterdir() if d.is_dir()]
+        if len(dirs) != 1:
+            raise SystemExit(f"--init: {path} should hold one checkpoint folder, found {dirs}")
+        path = dirs[0]
+    return models.load_openpi_params(path, model, dtype=jnp.float32)
 
 
 def parse_rounds(text: str) -> list[tuple[float, float, int]]:
@@ -124,6 +147,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=1_000_003)
     parser.add_argument("--time-budget", type=float, default=480.0, help="s; stop training after")
     parser.add_argument("--out", default=None, help="checkpoint dir")
+    parser.add_argument(
+        "--init", default=None, help="start from this checkpoint (its dir, or the .tar of one)"
+    )
     parser.add_argument("--archive", default=None, help="also write the checkpoint as this .tar")
     parser.add_argument("--results", default=str(ROOT / "experiments" / "results"))
     parser.add_argument("--small", action="store_true", help="CPU smoke run: tiny sizes")
@@ -157,6 +183,8 @@ def main(argv=None) -> dict:
     total_steps = sum(steps for _, _, steps in rounds)
     optimizer = training.make_optimizer(args.lr, total_steps)
     params = models.init_params(model, jax.random.key(args.seed))
+    if args.init:
+        params = load_initial(args.init, saved_model)
     state = training.init_train_state(params, optimizer)
     root_key = jax.random.key(args.seed)
     task_ids = jnp.asarray(spread_tasks(args.envs, weights))
@@ -178,6 +206,7 @@ def main(argv=None) -> dict:
         "lr": args.lr,
         "shift": args.shift,
         "seed": args.seed,
+        "init": args.init,
         "rounds": [],
         "loss_curve_per_100_steps": [],
     }

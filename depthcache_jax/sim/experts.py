@@ -11,15 +11,22 @@ destination, `depthcache_jax.sim.tasks.stage_done`):
 
 1. gripper closed but not holding the stage's cube (just placed the previous one, or a failed
    grasp): hold position and open;
-2. not holding it: rise to a safe height if low and far, move over the cube while turning the yaw
-   to the cube's nearest face and descending through a funnel (the height above the cube shrinks
-   with the xy and yaw errors, `_funnel`), close once aligned at the cube's centre;
+2. not holding it: rise to a safe height if low and far, move over the cube descending through a
+   funnel (the height above the cube shrinks with the xy error, `_funnel`), close once centred;
 3. holding it: lift to the carry height if low and far, move over the destination (a per-stage
    spot in the bin, or the top of the support cube) descending through the same funnel; the stage
    then counts as done and phase 1 releases it;
 4. all stages done: open, then rise.
 
 All tasks share this state machine because the plan (which cube goes where) is data in the state.
+
+The expert never turns the hand (its yaw command is always 0). The open gripper (8 cm) takes a
+4 cm cube at any yaw (its diagonal is 5.7 cm; the closing fingers square it up), so yaw alignment
+is not needed: with the hand's yaw held, the expert still solves every task on every seed
+(`experiments/results/experts.md`). An earlier expert turned to the cube's nearest face and gated
+the descent on the yaw error; a vision policy trained on it did not learn the yaw (its output was
+uncorrelated with the label) and stalled above the cube, held there by the yaw gate
+(`experiments/results/diagnose_policy_pick_place.md`).
 """
 
 from __future__ import annotations
@@ -40,7 +47,6 @@ from depthcache_jax.sim.tasks import (
     EnvState,
     aperture,
     cube_positions,
-    cube_yaws,
     grasped,
     stage_done,
 )
@@ -53,30 +59,23 @@ APPROACH_DZ = 0.09
 BIN_RELEASE_Z = 0.035
 #: Per-stage drop spots in the bin (offsets from its centre, m), so sorted cubes do not pile up.
 BIN_SPOTS = np.array([[-0.035, -0.035], [0.035, 0.0], [-0.035, 0.035]], np.float32)
-#: Alignment tolerances (m, rad) within which the gripper closes on a cube.
-XY_TOL = 0.008
-YAW_TOL = 0.1
-#: The descent funnel: the height above the goal scales with the xy error over this span (m), and
-#: with the yaw error over `FUNNEL_YAW` (rad), both past their tolerance.
+#: Centring tolerance (m) within which the gripper closes on a cube. Grasps still hold with the
+#: hand a constant 1 cm off the cube's centre on every seed (2 cm: 78 %), so 1 cm leaves a policy
+#: slack without costing the expert.
+XY_TOL = 0.01
+#: The descent funnel: the height above the goal scales with the xy error past ``XY_TOL / 2`` over
+#: this span (m).
 FUNNEL_XY = 0.02
-FUNNEL_YAW = 0.3
 
 
-def _funnel(xy_err, yaw_err):
-    """Height fraction in ``[0, 1]`` above the goal: 0 once aligned, 1 when far off.
+def _funnel(xy_err):
+    """Height fraction in ``[0, 1]`` above the goal: 0 once centred, 1 when far off.
 
     A descent that waits for a hard alignment threshold (the first expert's) is not imitable: a
     vision policy cannot tell 5 mm from 7 mm error, so its DAgger labels said "hover and nudge"
     forever. With a funnel, the label's height varies smoothly with the error.
     """
-    xy = (xy_err - XY_TOL / 2) / FUNNEL_XY
-    yaw = (yaw_err - YAW_TOL / 2) / FUNNEL_YAW
-    return jnp.clip(jnp.maximum(xy, yaw), 0.0, 1.0)
-
-
-def _wrap_quarter(angle):
-    """Wrap to ``[-π/4, π/4)``: a cube looks the same every quarter turn."""
-    return jnp.mod(angle + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
+    return jnp.clip((xy_err - XY_TOL / 2) / FUNNEL_XY, 0.0, 1.0)
 
 
 def _waypoint(state: EnvState):
@@ -84,7 +83,6 @@ def _waypoint(state: EnvState):
     scene = load_scene()
     data = state.data
     ee = data.qpos[0:3]
-    yaw = data.qpos[3]
     ap = aperture(data)
     pos = cube_positions(scene, data)
     done = stage_done(scene, state)
@@ -110,24 +108,22 @@ def _waypoint(state: EnvState):
     # follows the funnel (descend as the xy error shrinks).
     d_err = jnp.linalg.norm(ee[:2] - dest_pt[:2])
     lift_first = (ee[2] < CARRY_Z - 0.02) & (d_err > FUNNEL_XY + XY_TOL)
-    carry_s = _funnel(d_err, 0.0)
+    carry_s = _funnel(d_err)
     carry = jnp.where(
         lift_first,
         jnp.array([ee[0], ee[1], CARRY_Z]),
         jnp.concatenate([dest_pt[:2], (dest_pt[2] + carry_s * (CARRY_Z - dest_pt[2]))[None]]),
     )
 
-    # Phase 2: approach, align, descend, close.
-    yaw_goal = yaw + _wrap_quarter(cube_yaws(scene, data)[obj] - yaw)
+    # Phase 2: approach, centre, descend, close.
     o_err = jnp.linalg.norm(ee[:2] - cube[:2])
-    yaw_err = jnp.abs(yaw_goal - yaw)
     approach_z = cube[2] + APPROACH_DZ
-    aligned = (o_err < XY_TOL) & (yaw_err < YAW_TOL)
+    aligned = o_err < XY_TOL
     rise_first = (ee[2] < approach_z - 0.02) & (o_err > FUNNEL_XY + XY_TOL)
     approach = jnp.where(
         rise_first,
         jnp.array([ee[0], ee[1], approach_z]),
-        jnp.concatenate([cube[:2], (cube[2] + _funnel(o_err, yaw_err) * APPROACH_DZ)[None]]),
+        jnp.concatenate([cube[:2], (cube[2] + _funnel(o_err) * APPROACH_DZ)[None]]),
     )
     close_now = aligned & (jnp.abs(ee[2] - cube[2]) < 0.008)
 
@@ -158,9 +154,7 @@ def _waypoint(state: EnvState):
             ),
         ),
     )
-    turn = ~all_done & ~holding & is_open
-    yaw_target = jnp.where(turn, yaw_goal, data.ctrl[3])
-    return target, yaw_target, grip
+    return target, data.ctrl[3], grip
 
 
 def expert_chunk(state: EnvState, key: jax.Array, horizon: int = 10) -> Float[Array, "H 7"]:
