@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from serve_helpers import norm_stats, random_params, tiny_checkpoint, tiny_policy
 
-from depthcache_jax import deploy, serve
+from depthcache_jax import deploy, models, serve
 from depthcache_jax.models.normalize import normalize, save_norm_stats, unnormalize
 from depthcache_jax.serve import msgpack_numpy
 from depthcache_jax.serve import policy as served
@@ -268,6 +268,9 @@ def _episode(policy, session, seed, calls, reset_at=None):
 
 def test_tokens_go_down_and_no_call_compiles():
     policy = tiny_policy()
+    # The weights are laid out for the fast runtime once, not inside every call.
+    assert isinstance(policy.params, models.RuntimeParams)
+    assert all(isinstance(p, models.RuntimeParams) for p in policy._device_params.values())
     traces = dict(served.TRACES)
     compiles = deploy.BACKEND_COMPILES["count"]
     session = policy.new_session()

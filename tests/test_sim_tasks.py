@@ -114,9 +114,11 @@ def test_success_false_at_reset(tasks, episodes):
 
 
 def test_expert_episodes_succeed(episodes):
-    names, _, final, trace = episodes
+    names, starts, final, trace = episodes
     per_task = trace[:, -1].reshape(len(names), SEEDS)
     assert per_task.all(), dict(zip(names, per_task.tolist()))
+    # ...without ever turning the hand: the open gripper takes a cube at any yaw.
+    np.testing.assert_allclose(final.data.qpos[:, 3], starts.data.qpos[:, 3], atol=1e-3)
     assert np.isfinite(np.asarray(final.data.qpos)).all()
     # The perturbation fired in the perturb episodes and nowhere else.
     pushed = np.asarray(final.pushed).reshape(len(names), SEEDS)

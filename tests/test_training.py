@@ -182,3 +182,25 @@ def test_make_task_bank_rejects_unknown_tasks(model):
     with pytest.raises(ValueError, match="unknown task"):
         training.make_task_bank(("pick_place", "fly"), resolution=32, max_token_len=48)
     assert sim.TASK_NAMES  # the message lists them
+
+
+def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_path, monkeypatch):
+    """``train_policy.py --init`` reads a run's checkpoint from the .tar it came back as."""
+    import importlib.util
+    import pathlib
+    import tarfile
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "train_policy.py"
+    monkeypatch.syspath_prepend(str(path.parent))  # its `common` import, as when run as a script
+    spec = importlib.util.spec_from_file_location("train_policy", path)
+    train_policy = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train_policy)
+    trained = jax.tree.map(lambda x: x + 0.5, params)
+    models.save_params(tmp_path / "policy_small", trained)
+    with tarfile.open(tmp_path / "run.tar", "w") as archive:
+        archive.add(tmp_path / "policy_small", arcname="policy_small")
+    for source in (tmp_path / "run.tar", tmp_path / "policy_small"):
+        restored = train_policy.load_initial(str(source), model)
+        for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(trained), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            assert a.dtype == jnp.float32

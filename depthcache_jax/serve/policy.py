@@ -286,6 +286,10 @@ class ServedPolicy:
         if int(max_batch) < 1:
             raise ValueError(f"--max-batch {max_batch}: need at least 1")
         self.spec = spec
+        if spec.model.runtime == "fast":
+            # The fast runtime's weight layout, once: passing the openpi tree instead would redo
+            # the relayout (a copy of the weights) inside every jitted call.
+            params = models.prepare_params(spec.model, params)
         self.params = params
         self.devices = tuple(sharding.make_mesh(devices, flag="--devices").devices.flat)
         self.max_batch = int(max_batch)
