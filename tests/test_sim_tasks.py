@@ -19,7 +19,7 @@ from depthcache_jax.sim.tasks import carrying, stage_done
 
 RES = 16
 EPISODE = (
-    340  # control steps: every task's expert finishes (sort: mean 276, max 330 over 128 seeds)
+    360  # control steps: every task's expert finishes (sort: mean 282, max 350 over 128 seeds)
 )
 SEEDS = 2
 
