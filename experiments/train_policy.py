@@ -80,6 +80,17 @@ def load_initial(path: str, model) -> dict:
     return models.load_openpi_params(path, model, dtype=jnp.float32)
 
 
+def round_deadline(time_left: float, steps_left: list[int], reserve: float) -> float:
+    """Seconds of training this round may take: its share, by planned steps, of the time left
+    after ``reserve`` (the later rounds' collection and the final evaluation). A slow device then
+    trains every round less instead of skipping the last (on-policy) rounds.
+
+    >>> round_deadline(100.0, [300, 100], 20.0)
+    60.0
+    """
+    return max(0.0, time_left - reserve) * steps_left[0] / max(sum(steps_left), 1)
+
+
 def parse_rounds(text: str) -> list[tuple[float, float, int]]:
     """``"beta:noise:steps,..."`` → ``[(beta, noise, steps), ...]`` with range checks."""
     rounds = []
@@ -145,7 +156,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--shift", type=int, default=3, help="random-shift augmentation (px)")
     parser.add_argument("--execute", type=int, default=5, help="actions executed per chunk")
     parser.add_argument("--seed", type=int, default=1_000_003)
-    parser.add_argument("--time-budget", type=float, default=480.0, help="s; stop training after")
+    parser.add_argument(
+        "--time-budget",
+        type=float,
+        default=480.0,
+        help="s for the whole run; each round trains at most its share (by planned steps)",
+    )
     parser.add_argument("--out", default=None, help="checkpoint dir")
     parser.add_argument(
         "--init", default=None, help="start from this checkpoint (its dir, or the .tar of one)"
@@ -243,29 +259,35 @@ def main(argv=None) -> dict:
             flush=True,
         )
         start = time.perf_counter()
-        window = []
+        deadline = round_deadline(
+            args.time_budget - (start - start_all),
+            [s for _, _, s in rounds[index:]],
+            collect_s * (len(rounds) - index - 1 + args.eval_rounds),
+        )
+        window, done_here = [], 0
         for _ in tqdm(range(steps), desc=f"train round {index}", unit="step", mininterval=5):
             key = jax.random.fold_in(jax.random.fold_in(root_key, 1 << 24), steps_done)
             state, loss = training.train_step(
                 model, optimizer, state, data, text, key, batch=args.batch, shift=args.shift
             )
             steps_done += 1
+            done_here += 1
             window.append(loss)
             if len(window) == 100:
                 losses.append(float(np.mean(jax.device_get(window))))
                 window = []
-            if time.perf_counter() - start_all > args.time_budget:
-                stopped_early = True
+            if time.perf_counter() - start > deadline:
                 break
         if window:
             losses.append(float(np.mean(jax.device_get(window))))
-        record["train_steps"] = steps
+        if done_here < steps:
+            stopped_early = True
+            print(f"round {index}: its time share ran out after {done_here} of {steps} steps")
+        record["train_steps_planned"] = steps
+        record["train_steps"] = done_here
         record["train_s"] = round(time.perf_counter() - start, 1)
         record["loss_last_100"] = losses[-1] if losses else None
         info["rounds"].append(record)
-        if stopped_early:
-            print(f"time budget {args.time_budget} s reached after {steps_done} steps", flush=True)
-            break
 
     eval_ids = jnp.asarray(spread_tasks(args.envs, [1.0] * len(names)))
     final, eval_s = None, 0.0
@@ -313,7 +335,14 @@ def render_markdown(info: dict) -> str:
         f"execute {info['execute']} of {info['horizon']}",
         f"- batch {info['batch']}, lr {info['lr']}, shift augmentation {info['shift']} px, "
         f"{info['steps']} updates, wall {info['wall_s']} s"
-        + (" (stopped by the time budget)" if info["stopped_early"] else ""),
+        + (" (rounds cut to their share of the time budget)" if info["stopped_early"] else ""),
+        "",
+        "Updates per round (planned): "
+        + ", ".join(
+            f"{r.get('train_steps', '?')} ({r.get('train_steps_planned', '?')})"
+            for r in info["rounds"]
+        )
+        + ".",
         "",
         "Success is over the episodes that *ended* within a round (auto-reset), on training-stream "
         "seeds; the held-out evaluation is `eval_success`. Phases say where failed episodes "
