@@ -186,7 +186,13 @@ def _merging_step(cfg, state: CacheState, signals) -> CacheState:
     if not cfg.use_reinit:
         return stepped
     score = reinit_score(
-        depth, steady, state.init_depth, state.init_valid, state.attention_protected
+        depth,
+        steady,
+        state.init_depth,
+        state.init_valid,
+        state.attention_protected,
+        cfg.reinit_change,
+        cfg.static_eps,
     )
     fire = (score > cfg.reinit_threshold) & ~carrying
     return branch.select_tree(fire, _restart_warmup(cfg, stepped), stepped)

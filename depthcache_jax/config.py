@@ -236,6 +236,10 @@ class DepthCacheConfig:
         [gap] 0.3.
       reinit_threshold [δ_reinit]: re-initialize when the mean |d(t) − d(t_init)| over P_att exceeds
         this (metres), eq. (4). [gap] 0.02.
+      reinit_change: what eq. (4) counts as a patch's change (`schedule.reinit_score`):
+        ``"absolute"`` (the paper's |Δd|), ``"increase"`` (only depth that grew: the target left;
+        the arm passing in front counts 0) or ``"unoccluded"`` (|Δd| over the attended patches
+        that did not come closer by more than ``static_eps``). [ours] ``"absolute"``.
       uniform_ratio: the single merge ratio used when ``use_depth_partition`` is off. [gap] 0.4, the
         midpoint of [r_min, r_max], so the ablation removes a similar share of tokens.
       merge_rounds: bipartite rounds per frame. [gap] None → the fewest rounds that can reach the
@@ -272,6 +276,7 @@ class DepthCacheConfig:
     history_len: int | None = None
     restore_fraction: float = 0.3
     reinit_threshold: float = 0.02
+    reinit_change: Literal["absolute", "increase", "unoccluded"] = "absolute"
     uniform_ratio: float = 0.4
     merge_rounds: int | None = None
     aux_motion_high: float = 0.3
@@ -333,6 +338,9 @@ class DepthCacheConfig:
         )
         bools = {name: check_bool(owner, name, getattr(self, name)) for name in flags}
         check_choice(owner, "depth_reduce", self.depth_reduce, ("median", "mean"))
+        check_choice(
+            owner, "reinit_change", self.reinit_change, ("absolute", "increase", "unoccluded")
+        )
         if not isinstance(self.actions, ActionLayout):
             raise ValueError(
                 f"{owner}.actions: expected an ActionLayout, got {_describe(self.actions)}"

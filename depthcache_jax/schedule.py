@@ -72,12 +72,37 @@ def reinit_score(
     init_depth: Float[Array, " P"],
     init_known: Bool[Array, " P"],
     attended: Bool[Array, " P"],
+    change: str = "absolute",
+    occlusion_eps: float = 0.01,
 ) -> Float[Array, ""]:
-    """Eq. (4)'s left side: mean over P_att of |d_i(t) − d_i(t_init)|.
+    """Eq. (4)'s left side: mean over P_att of the depth change since t_init.
 
     Only patches whose depth is known now and at t_init enter the mean, so holes cannot trigger a
     re-initialization; with no such patch the score is 0.
+
+    Args:
+      change: how a patch's change counts (static):
+
+        - ``"absolute"``: |d_i(t) − d_i(t_init)|, the paper's eq. (4);
+        - ``"increase"``: max(d_i(t) − d_i(t_init), 0): only depth that grew (the attended target
+          left, showing what was behind it) counts; a patch that came closer (the arm passing in
+          front) counts 0 but stays in the mean;
+        - ``"unoccluded"``: |d_i(t) − d_i(t_init)| over the attended patches that did not come
+          closer by more than ``occlusion_eps`` (those the arm occludes leave the mean).
+      occlusion_eps: metres (``"unoccluded"`` only).
     """
     use = attended & known & init_known
-    total = jnp.where(use, jnp.abs(depth - init_depth), 0.0).sum()
+    delta = depth - init_depth
+    if change == "absolute":
+        value = jnp.abs(delta)
+    elif change == "increase":
+        value = jnp.maximum(delta, 0.0)
+    elif change == "unoccluded":
+        use = use & (delta >= -occlusion_eps)
+        value = jnp.abs(delta)
+    else:
+        raise ValueError(
+            f"reinit_score: change must be 'absolute', 'increase' or 'unoccluded', got {change!r}"
+        )
+    total = jnp.where(use, value, 0.0).sum()
     return total / jnp.maximum(use.sum(), 1).astype(jnp.float32)

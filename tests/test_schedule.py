@@ -2,9 +2,11 @@
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.schedule import (
     moving_patches,
     push_history,
@@ -79,3 +81,23 @@ def test_eq4_mean_over_known_attended_patches():
     assert abs(float(score) - 0.25) < 1e-6
     empty = reinit_score(depth, known, init, jnp.ones(4, bool), jnp.zeros(4, bool))
     assert float(empty) == 0.0
+
+
+def test_eq4_variants_ignore_the_arm_coming_closer():
+    init = jnp.asarray([1.0, 1.0, 1.0, 1.0])
+    # Patch 0 unchanged, 1 came 0.5 m closer (the arm in front), 2 moved 0.3 m away (the target
+    # left), 3 came 5 mm closer (within occlusion_eps: not an occluder).
+    depth = jnp.asarray([1.0, 0.5, 1.3, 0.995])
+    args = (depth, jnp.ones(4, bool), init, jnp.ones(4, bool), jnp.ones(4, bool))
+    assert abs(float(reinit_score(*args)) - (0.5 + 0.3 + 0.005) / 4) < 1e-6  # the paper's |Δd|
+    assert abs(float(reinit_score(*args, "increase")) - 0.3 / 4) < 1e-6
+    unoccluded = reinit_score(*args, "unoccluded", occlusion_eps=0.01)
+    assert abs(float(unoccluded) - (0.3 + 0.005) / 3) < 1e-6
+    with pytest.raises(ValueError, match="change"):
+        reinit_score(*args, "relative")
+
+
+def test_reinit_change_is_a_checked_config_choice():
+    assert DepthCacheConfig(reinit_change="increase").reinit_change == "increase"
+    with pytest.raises(ValueError, match="reinit_change"):
+        DepthCacheConfig(reinit_change="decrease")
