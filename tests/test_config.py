@@ -85,6 +85,7 @@ BAD_VALUES = {
     "edge_threshold": [-0.05, 0.0, "0.05"],
     "edge_relative": [1, "yes"],
     "depth_reduce": ["max", 3],
+    "reinit_change": ["relative", 1],
     "min_valid_fraction": [0.0, 1.5],
     "change_valid_fraction": [0.0, -1.0],
     "kmeans_iters": [0, 2.5],
@@ -118,7 +119,7 @@ def test_every_field_has_rejected_values():
 def test_bad_field_values_raise_naming_the_field(field, value):
     with pytest.raises(ValueError, match=rf"DepthCacheConfig\.{field}: ") as error:
         dc.DepthCacheConfig(**{field: value})
-    if field not in ("views", "actions", "aux_motion_low", "depth_reduce"):
+    if field not in ("views", "actions", "aux_motion_low", "depth_reduce", "reinit_change"):
         assert "expected" in str(error.value) and repr(value)[:3] in str(error.value)
 
 
