@@ -227,6 +227,8 @@ class StepRecord:
       success: bool, the task was solved at some point during this call's actions.
       done: bool, the episode ended with this call (the next call starts a fresh one).
       episode: int32 index of the episode this call belongs to.
+      reinits: int32 re-initializations (eq. (4)) of the compressor so far in this episode, for a
+        compressor whose state counts them (DepthCache's ``reinit_count``); 0 for the others.
     """
 
     num_tokens: jax.Array
@@ -237,6 +239,13 @@ class StepRecord:
     success: jax.Array
     done: jax.Array
     episode: jax.Array
+    reinits: jax.Array
+
+
+def _reinit_count(compressor_state) -> jax.Array:
+    """The compressor state's re-initialization counter, or 0 where it keeps none."""
+    count = getattr(compressor_state, "reinit_count", None)
+    return jnp.zeros((), jnp.int32) if count is None else jnp.asarray(count, jnp.int32)
 
 
 def _fresh(cfg: LoopConfig, key: jax.Array, episode, total_calls) -> LoopState:
@@ -370,6 +379,7 @@ def advance(
         success=success,
         done=done,
         episode=loop.episode,
+        reinits=_reinit_count(compressor_state),
     )
     nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, current)
     return nxt, record

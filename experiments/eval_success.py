@@ -97,6 +97,35 @@ def rollout_seeds(
     return sharding.unpad(sharding.gather(records), size), timing
 
 
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % for ``z = 1.96``).
+
+    >>> [round(x, 3) for x in wilson(9, 10)]
+    [0.596, 0.982]
+    """
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (float(max(0.0, centre - half)), float(min(1.0, centre + half)))
+
+
+def chunk_change(actions: np.ndarray, first: np.ndarray, execute: int) -> float:
+    """Frame-to-frame change of the action chunks: the mean |a| difference between the part of a
+    call's chunk that was not executed and the next call's prediction for the same steps, over
+    consecutive calls of episode 0 (``actions [S, C, H, A]``, ``first [S, C]``). Smoother
+    re-planning gives smaller values (the paper's argument for progressive merging)."""
+    horizon = actions.shape[2]
+    if execute >= horizon or actions.shape[1] < 2:
+        return float("nan")
+    late = actions[:, :-1, execute:]  # what call t planned for after its executed prefix
+    early = actions[:, 1:, : horizon - execute]  # what call t+1 plans for the same steps
+    pair = first[:, :-1] & first[:, 1:]
+    diff = np.abs(late - early).mean(axis=(2, 3))
+    return float(diff[pair].mean()) if pair.any() else float("nan")
+
+
 def evaluate(
     cfg, params, text, seeds: int, base_seed: int, mesh=None, chunk: int | None = None
 ) -> dict:
@@ -109,10 +138,14 @@ def evaluate(
     first = records.episode == 0  # [seeds, calls]
     success = (records.success & first).any(axis=1)
     tokens = np.where(first, records.num_tokens, 0).sum(axis=1) / np.maximum(first.sum(axis=1), 1)
+    reinits = np.where(first, records.reinits, 0).max(axis=1)
     return {
         "seeds": seeds,
         "success_rate": float(success.mean()),
         "successes": int(success.sum()),
+        "success_ci95": wilson(int(success.sum()), seeds),
+        "reinits_per_episode": float(reinits.mean()),
+        "chunk_change": chunk_change(np.asarray(records.actions), first, cfg.execute),
         "tokens_per_call_mean": float(tokens.mean()),
         "retention_rho": float(tokens.mean() / cfg.num_tokens),
         "calls_per_episode": cfg.calls_per_episode,
@@ -154,6 +187,12 @@ def main(argv=None) -> dict:
         default=None,
         help="environments per vmap on a device (default: seeds / all devices, rounded up)",
     )
+    parser.add_argument(
+        "--match-rho",
+        action="store_true",
+        help="run depthcache first, then every compressor with a `retention` field (the baselines) "
+        "at DepthCache's measured rho, unless --set gives one",
+    )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
 
@@ -167,13 +206,19 @@ def main(argv=None) -> dict:
     print(f"policy: {note}", flush=True)
     text = rollout.instruction_tokens(base)
     overrides = parse_overrides(args.set)
+    if args.match_rho:
+        names = ["depthcache", *(n for n in names if n != "depthcache")]
     results = {}
     for name in names:
         compressor = compressors.get(name)
         fields = {f.name for f in dataclasses.fields(compressor.config)}
-        compressor = compressor.replace(**{k: v for k, v in overrides.items() if k in fields})
+        chosen = {k: v for k, v in overrides.items() if k in fields}
+        if args.match_rho and "retention" in fields and "retention" not in chosen:
+            chosen["retention"] = round(results["depthcache"]["retention_rho"], 4)
+        compressor = compressor.replace(**chosen)
         cfg = rollout.make_loop_config(base.task, model, compressor, execute=args.execute)
         results[name] = evaluate(cfg, params, text, args.seeds, args.seed, mesh, args.chunk)
+        results[name]["overrides"] = chosen
         r = results[name]
         print(
             f"{name:>20s}: success {r['successes']}/{r['seeds']}, tokens/call "
@@ -218,14 +263,22 @@ def main(argv=None) -> dict:
         f"- policy: {model.name}; {note}",
         f"- {base.num_tokens} image tokens uncompressed; {args.execute} actions per model call",
         "",
-        "| compressor | success | tokens/call | ρ | compile s | run s | episodes/s | ms/call/env |",
-        "|---|---|---|---|---|---|---|---|",
+        "Success over episode 0 of every seed, with its 95 % Wilson interval; re-inits: eq. (4) "
+        "firings per episode; chunk Δ: mean |a| change between consecutive chunks' overlap.",
+        "",
+        "| compressor | settings | success | 95 % CI | tokens/call | ρ | re-inits/ep | chunk Δ | "
+        "compile s | run s | episodes/s | ms/call/env |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
+        settings = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "default"
+        low, high = r["success_ci95"]
         lines.append(
-            f"| {name} | {r['successes']}/{r['seeds']} ({r['success_rate']:.2f}) | "
-            f"{r['tokens_per_call_mean']:.1f} | {r['retention_rho']:.3f} | {r['compile_s']:.1f} | "
-            f"{r['run_s']:.1f} | {r['episodes_per_s']:.2f} | {r['ms_per_call_per_env']:.2f} |"
+            f"| {name} | {settings} | {r['successes']}/{r['seeds']} ({r['success_rate']:.2f}) | "
+            f"[{low:.2f}, {high:.2f}] | {r['tokens_per_call_mean']:.1f} | "
+            f"{r['retention_rho']:.3f} | {r['reinits_per_episode']:.2f} | "
+            f"{r['chunk_change']:.3f} | {r['compile_s']:.1f} | {r['run_s']:.1f} | "
+            f"{r['episodes_per_s']:.2f} | {r['ms_per_call_per_env']:.2f} |"
         )
     write_results(stem, result, lines)
     return result
