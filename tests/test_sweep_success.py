@@ -1,0 +1,95 @@
+"""`experiments/sweep_success.py` wiring on CPU: which config every point evaluates, files and plots.
+
+The evaluation itself (`eval_success.evaluate`, one compile per point) is covered by the sharding
+tests; here a recording stand-in takes its place, so the module compiles nothing.
+"""
+
+import importlib.util
+import json
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    spec = importlib.util.spec_from_file_location(
+        "sweep_success", ROOT / "experiments" / "sweep_success.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["sweep_success"] = module  # its dataclass looks itself up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_plan_lists_each_point_once_in_order(sweep):
+    points = sweep.plan(
+        ["curve", "r_max", "eta", "reinit"], [0.6, 0.3], [0.05, 0.9], [0.2], ["random"]
+    )
+    labels = [p.label for p in points]
+    assert labels == [
+        "identity",
+        "depthcache",
+        "random (retention=0.6)",
+        "random (retention=0.3)",
+        "depthcache (r_max=0.05, r_min=0.05)",  # r_min clipped to r_max
+        "depthcache (r_max=0.9, r_min=0.1)",
+        "depthcache (merge_window=5)",
+        "depthcache (reinit_change=absolute)",
+        "depthcache (reinit_change=increase)",
+        "depthcache (reinit_change=unoccluded)",
+    ]
+    assert {p.sweep for p in points[4:6]} == {"r_max"}  # the curve's DepthCache points
+    with pytest.raises(SystemExit, match="unknown sweep"):
+        sweep.plan(["nope"], [], [], [], [])
+
+
+def test_every_point_evaluates_its_own_config(sweep, tmp_path):
+    seen = []
+
+    def fake_evaluate(cfg, params, text, seeds, seed):
+        seen.append(cfg.compressor)
+        rho = getattr(cfg.compressor.config, "retention", 0.6)
+        return {
+            "seeds": seeds, "successes": 1, "success_rate": 0.5, "success_ci95": (0.1, 0.9),
+            "tokens_per_call_mean": 32 * rho, "retention_rho": rho, "chunk_change": 0.1,
+            "reinits_per_episode": 0.0, "compile_s": 0.0,
+        }  # fmt: skip
+
+    argv = [
+        "--model", "tiny", "--tasks", "pick_place", "--seeds", "2", "--max-steps", "10",
+        "--sweeps", "curve,eta,reinit", "--rhos", "0.5", "--r-max", "0.9", "--etas", "1.0",
+        "--curve-compressors", "tome_uniform", "--out", str(tmp_path),
+    ]  # fmt: skip
+    result = sweep.main(argv, evaluate=fake_evaluate)
+    names = [c.name for c in seen]
+    assert (
+        names
+        == ["identity", "depthcache", "tome_uniform", "depthcache", "depthcache"]
+        + ["depthcache"] * 3
+    )
+    assert seen[2].config.retention == 0.5
+    assert (seen[3].config.r_max, seen[3].config.r_min) == (0.9, 0.1)
+    assert seen[4].config.merge_window == 1
+    assert [c.config.reinit_change for c in seen[5:]] == ["absolute", "increase", "unoccluded"]
+    saved = json.loads((tmp_path / "sweep_success_cpu.json").read_text())
+    assert len(saved["tasks"]["pick_place"]) == 8 and saved == json.loads(json.dumps(result))
+    page = (tmp_path / "sweep_success_cpu.md").read_text()
+    assert "| eta | depthcache | merge_window=1 |" in page and "git commit" in page
+    assert (tmp_path / "sweep_success_pick_place_cpu.png").stat().st_size > 10_000
+
+
+def test_budget_stops_new_points_and_says_so(sweep, tmp_path):
+    calls = []
+    result = sweep.main(
+        ["--model", "tiny", "--tasks", "pick_place", "--max-steps", "10", "--sweeps", "reinit",
+         "--budget-s", "0", "--out", str(tmp_path)],
+        evaluate=lambda *a: calls.append(a),
+    )  # fmt: skip
+    assert not calls and len(result["not_run"]) == 3
+    assert "Not run" in (tmp_path / "sweep_success_cpu.md").read_text()
