@@ -1,0 +1,45 @@
+"""`experiments/eval_success.py`'s statistics: Wilson intervals and the chunk-to-chunk change."""
+
+import importlib.util
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ev():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    spec = importlib.util.spec_from_file_location(
+        "eval_success", ROOT / "experiments" / "eval_success.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_wilson_interval_values(ev):
+    low, high = ev.wilson(9, 10)
+    assert (round(low, 3), round(high, 3)) == (0.596, 0.982)  # the textbook 95 % values
+    assert ev.wilson(0, 128)[0] == 0.0 and 0.02 < ev.wilson(0, 128)[1] < 0.03
+    assert ev.wilson(128, 128)[1] == pytest.approx(1.0) and ev.wilson(128, 128)[0] > 0.97
+    assert ev.wilson(0, 0) == (0.0, 1.0)
+
+
+def test_chunk_change_compares_the_overlap_of_consecutive_calls(ev):
+    seeds, calls, horizon, execute = 2, 4, 6, 2
+    actions = np.zeros((seeds, calls, horizon, 7), np.float32)
+    # Seed 0 re-plans exactly what it planned (a chunk that slides): change 0 on its overlap...
+    for t in range(calls):
+        actions[0, t] = (np.arange(horizon) + t * execute)[:, None]
+    # ...seed 1 plans +1 everywhere on its second call: the 1→2 and 2→3 pairs differ by 1... but
+    # the pair (2, 3) crosses into episode 1 and does not count.
+    actions[1, 1] = 1.0
+    first = np.array([[True] * 4, [True, True, True, False]])
+    change = ev.chunk_change(actions, first, execute)
+    # Pairs: seed 0: 3 pairs of 0; seed 1: (0,1) = 1, (1,2) = 1 → mean 2/5.
+    assert abs(change - 2 / 5) < 1e-6
+    assert np.isnan(ev.chunk_change(actions, first, horizon))  # nothing left unexecuted
