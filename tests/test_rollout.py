@@ -81,7 +81,7 @@ def looped(setup):
 
 
 def _assert_records_close(a, b):
-    for name in ("num_tokens", "kept", "done", "episode", "success", "carrying"):
+    for name in ("num_tokens", "kept", "done", "episode", "success", "carrying", "reinits"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     np.testing.assert_allclose(a.actions, b.actions, atol=1e-5, rtol=1e-5)
     np.testing.assert_allclose(a.gripper, b.gripper, atol=1e-5)
@@ -97,6 +97,11 @@ def test_scan_equals_python_loop(scanned, looped):
     counts = np.asarray(records.num_tokens)
     assert counts[0] == 32 and counts[1] < 32 and counts[2] == 32 and counts[3] < 32
     assert episode_success(records).shape == (3,)
+    # The record carries DepthCache's own re-init counter of the episode (before any auto-reset).
+    states, _ = looped
+    for call in np.nonzero(~np.asarray(records.done))[0]:
+        assert records.reinits[call] == states[call + 1].compressor.reinit_count
+    assert records.reinits.dtype == np.int32
 
 
 def test_auto_reset_gives_a_fresh_state(setup, looped):
@@ -163,6 +168,7 @@ def test_identity_is_the_uncompressed_reference_in_the_same_path():
     _, records = jax.device_get(_jitted_rollout(cfg, params, text, jax.random.key(1)))
     np.testing.assert_array_equal(records.num_tokens, [cfg.num_tokens] * 2)
     assert np.asarray(records.kept).all()
+    np.testing.assert_array_equal(records.reinits, [0, 0])  # identity keeps no counter
 
 
 @pytest.mark.parametrize(
