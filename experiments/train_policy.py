@@ -91,6 +91,40 @@ def round_deadline(time_left: float, steps_left: list[int], reserve: float) -> f
     return max(0.0, time_left - reserve) * steps_left[0] / max(sum(steps_left), 1)
 
 
+def heldout_success(names, model_name: str, checkpoint, seeds: int, max_steps=None) -> dict:
+    """Uncompressed success of the saved checkpoint per task, by `eval_success` itself: the
+    receding-horizon loop of `depthcache_jax.rollout` on ``split(key(0))`` seeds, which training
+    never uses (its seeds fold ``--seed`` with the round). One compile per task."""
+    import eval_success
+
+    from depthcache_jax import rollout
+    from depthcache_jax.cli import resolve_loop
+
+    out = {}
+    for task in names:
+        request = argparse.Namespace(
+            task=task,
+            model=model_name,
+            checkpoint=str(checkpoint),
+            execute=None,
+            compressors="identity",
+            max_steps=max_steps,
+            sim_resolution=None,
+            seed=0,
+        )
+        _, params, note, _, base = resolve_loop(request)
+        r = eval_success.evaluate(base, params, rollout.instruction_tokens(base), seeds, 0)
+        keep = ("seeds", "successes", "success_rate", "success_ci95", "compile_s", "run_s")
+        out[task] = {k: r[k] for k in keep} | {"weights": note}
+        low, high = r["success_ci95"]
+        print(
+            f"held-out {task}: {r['successes']}/{seeds} ({r['success_rate']:.3f}, 95 % CI "
+            f"[{low:.2f}, {high:.2f}])",
+            flush=True,
+        )
+    return out
+
+
 def parse_rounds(text: str) -> list[tuple[float, float, int]]:
     """``"beta:noise:steps,..."`` → ``[(beta, noise, steps), ...]`` with range checks."""
     rounds = []
@@ -168,6 +202,12 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--archive", default=None, help="also write the checkpoint as this .tar")
     parser.add_argument("--results", default=str(ROOT / "experiments" / "results"))
+    parser.add_argument(
+        "--heldout-seeds",
+        type=int,
+        default=0,
+        help="then run eval_success (identity) on this many held-out seeds per task",
+    )
     parser.add_argument("--small", action="store_true", help="CPU smoke run: tiny sizes")
     args = parser.parse_args(argv)
     names = tuple(n.strip() for n in args.tasks.split(",") if n.strip())
@@ -312,6 +352,12 @@ def main(argv=None) -> dict:
     out = pathlib.Path(args.out or ROOT / "depthcache_jax" / "checkpoints" / saved_model.name)
     models.save_params(out, state.ema, overwrite=True)
     (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
+    if args.heldout_seeds:
+        info["heldout"] = heldout_success(
+            names, saved_model.name, out, args.heldout_seeds, max_steps
+        )
+        info["wall_s"] = round(time.perf_counter() - start_all, 1)
+        (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
     if args.archive:
         with tarfile.open(args.archive, "w") as archive:
             archive.add(out, arcname=out.name)
@@ -322,6 +368,26 @@ def main(argv=None) -> dict:
         (results / "train_policy.md").write_text(render_markdown(info))
     print(f"saved {out} ({steps_done} steps, {info['wall_s']} s)")
     return info
+
+
+def heldout_lines(info: dict) -> list[str]:
+    """The held-out table (``--heldout-seeds``), or nothing."""
+    if not info.get("heldout"):
+        return []
+    lines = [
+        "Held-out uncompressed success (`eval_success`, identity, seeds `split(key(0))`, never "
+        "used in training):",
+        "",
+        "| task | success | 95 % CI |",
+        "|---|---|---|",
+    ]
+    for task, r in info["heldout"].items():
+        low, high = r["success_ci95"]
+        lines.append(
+            f"| {task} | {r['successes']}/{r['seeds']} ({r['success_rate']:.3f}) | "
+            f"[{low:.2f}, {high:.2f}] |"
+        )
+    return [*lines, ""]
 
 
 def render_markdown(info: dict) -> str:
@@ -344,6 +410,7 @@ def render_markdown(info: dict) -> str:
         )
         + ".",
         "",
+        *heldout_lines(info),
         "Success is over the episodes that *ended* within a round (auto-reset), on training-stream "
         "seeds; the held-out evaluation is `eval_success`. Phases say where failed episodes "
         "stopped.",
