@@ -143,7 +143,7 @@ def evaluate(
         "seeds": seeds,
         "success_rate": float(success.mean()),
         "successes": int(success.sum()),
-        "success_ci95": wilson(int(success.sum()), seeds),
+        "success_ci95": list(wilson(int(success.sum()), seeds)),  # a list: JSON round-trips it
         "reinits_per_episode": float(reinits.mean()),
         "chunk_change": chunk_change(np.asarray(records.actions), first, cfg.execute),
         "tokens_per_call_mean": float(tokens.mean()),
