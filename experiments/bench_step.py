@@ -21,17 +21,15 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import re
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from common import git_commit
+from common import run_record
 
 from depthcache_jax import DepthCacheConfig, init, step
 from depthcache_jax.config import pi05_views
@@ -160,14 +158,8 @@ def main(argv=None) -> dict:
         stats["vs_linear"] = stats["median_ms"] / (base * stats["batch"]) if base else None
 
     result = {
-        "benchmark": "bench_step",
-        "command": "python " + " ".join([os.path.relpath(__file__), *(argv or sys.argv[1:])]),
-        "git_commit": git_commit("depthcache_jax", "experiments/bench_step.py"),
-        "device": kind,
-        "platform": device.platform,
+        **run_record("bench_step", __file__, argv, ("depthcache_jax", "experiments/bench_step.py")),
         "num_devices": jax.device_count(),
-        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "jax_version": jax.__version__,
         # Other jobs share small CPU machines; the load says how much the numbers can be trusted.
         "load_average_1_5_15": list(os.getloadavg()),
         "cpu_count": os.cpu_count(),

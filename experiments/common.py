@@ -55,6 +55,22 @@ def write_results(stem: str, result: dict, lines: list[str]) -> None:
     print(f"wrote {stem}.json and {stem}.md")
 
 
+def run_record(benchmark: str, script: str, argv=None, commit_paths: tuple[str, ...] = ()) -> dict:
+    """The provenance fields a driver's result JSON starts with: ``benchmark``, ``command`` (as
+    run, relative to the working directory), ``git_commit`` (of ``commit_paths``, default the whole
+    tree), ``device`` (its kind), ``platform``, UTC ``date`` and ``jax_version``."""
+    device = jax.devices()[0]
+    return {
+        "benchmark": benchmark,
+        "command": "python " + " ".join([os.path.relpath(script), *(argv or sys.argv[1:])]),
+        "git_commit": git_commit(*commit_paths),
+        "device": device.device_kind,
+        "platform": device.platform,
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "jax_version": jax.__version__,
+    }
+
+
 def provenance() -> dict:
     """Command, commit, device (platform:kind), UTC date and jax version of this run."""
     device = jax.devices()[0]

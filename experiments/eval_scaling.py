@@ -18,7 +18,6 @@ Usage (item 4 of issue 13, on one machine with 8 GPUs; compiles once per compres
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import pathlib
 import sys
@@ -33,7 +32,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import eval_success  # noqa: E402
-from common import device_tag, git_commit, write_results  # noqa: E402
+from common import device_tag, run_record, write_results  # noqa: E402
 
 from depthcache_jax import compressors, sim  # noqa: E402
 
@@ -80,14 +79,8 @@ def main(argv=None) -> dict:
             }
     device = jax.devices()[0]
     result = {
-        "benchmark": "eval_scaling",
-        "command": "python " + " ".join([os.path.relpath(__file__), *(argv or sys.argv[1:])]),
-        "git_commit": git_commit(),
-        "device": device.device_kind,
-        "platform": device.platform,
+        **run_record("eval_scaling", __file__, argv),
         "device_counts": counts,
-        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "jax_version": jax.__version__,
         "rows": rows,
     }
     tag = device_tag(device)

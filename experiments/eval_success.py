@@ -28,7 +28,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import pathlib
 import sys
@@ -47,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
 
-from common import device_tag, git_commit, write_results  # noqa: E402
+from common import device_tag, run_record, write_results  # noqa: E402
 
 from depthcache_jax import compressors, rollout, sharding  # noqa: E402
 from depthcache_jax.cli import parse_overrides, resolve_loop  # noqa: E402
@@ -229,15 +228,9 @@ def main(argv=None) -> dict:
         )
     device = jax.devices()[0]
     result = {
-        "benchmark": "eval_success",
-        "command": "python " + " ".join([os.path.relpath(__file__), *(argv or sys.argv[1:])]),
-        "git_commit": git_commit(),
-        "device": device.device_kind,
-        "platform": device.platform,
+        **run_record("eval_success", __file__, argv),
         "devices": mesh.size,
         "processes": jax.process_count(),
-        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "jax_version": jax.__version__,
         "task": args.task,
         "instruction": base.task.instruction,
         "policy": model.name,

@@ -36,8 +36,6 @@ xla_flags.configure()  # before any JAX computation
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
-import datetime  # noqa: E402
-import os  # noqa: E402
 import pathlib  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -48,7 +46,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import eval_success  # noqa: E402
-from common import device_tag, git_commit, write_results  # noqa: E402
+from common import device_tag, run_record, write_results  # noqa: E402
 
 from depthcache_jax import compressors, rollout  # noqa: E402
 from depthcache_jax.cli import resolve_loop  # noqa: E402
@@ -236,13 +234,7 @@ def main(argv=None, evaluate=eval_success.evaluate) -> dict:
     start = time.perf_counter()
     device = jax.devices()[0]
     result = {
-        "benchmark": "sweep_success",
-        "command": "python " + " ".join([os.path.relpath(__file__), *(argv or sys.argv[1:])]),
-        "git_commit": git_commit(),
-        "device": device.device_kind,
-        "platform": device.platform,
-        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "jax_version": jax.__version__,
+        **run_record("sweep_success", __file__, argv),
         "seeds": args.seeds,
         "seed": args.seed,
         "tasks": {},

@@ -1,24 +1,13 @@
 """`experiments/eval_success.py`'s statistics: Wilson intervals and the chunk-to-chunk change."""
 
-import importlib.util
-import pathlib
-import sys
-
 import numpy as np
 import pytest
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from experiment_helpers import load_experiment
 
 
 @pytest.fixture(scope="module")
 def ev():
-    sys.path.insert(0, str(ROOT / "experiments"))
-    spec = importlib.util.spec_from_file_location(
-        "eval_success", ROOT / "experiments" / "eval_success.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("eval_success")
 
 
 def test_wilson_interval_values(ev):

@@ -1,24 +1,15 @@
 """experiments/soak.py, short: the deployment loop with every fault injected, no recompiles after
 warmup, no non-finite action, every injected non-finite token reported, bounded memory."""
 
-import importlib.util
-import pathlib
-import sys
-
 import pytest
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from experiment_helpers import load_experiment
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def soak():
-    spec = importlib.util.spec_from_file_location("soak", ROOT / "experiments" / "soak.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["soak"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("soak")
 
 
 def test_short_soak_with_every_fault(soak):

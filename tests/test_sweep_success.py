@@ -4,27 +4,15 @@ The evaluation itself (`eval_success.evaluate`, one compile per point) is covere
 tests; here a recording stand-in takes its place, so the module compiles nothing.
 """
 
-import importlib.util
 import json
-import pathlib
 
 import pytest
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from experiment_helpers import load_experiment
 
 
 @pytest.fixture(scope="module")
 def sweep():
-    import sys
-
-    sys.path.insert(0, str(ROOT / "experiments"))
-    spec = importlib.util.spec_from_file_location(
-        "sweep_success", ROOT / "experiments" / "sweep_success.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["sweep_success"] = module  # its dataclass looks itself up there
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("sweep_success")
 
 
 def test_plan_lists_each_point_once_in_order(sweep):

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from experiment_helpers import load_experiment
 
 from depthcache_jax import models, sim, training
 from depthcache_jax.sim.experts import expert_chunk
@@ -184,31 +185,22 @@ def test_make_task_bank_rejects_unknown_tasks(model):
     assert sim.TASK_NAMES  # the message lists them
 
 
-def _train_policy(monkeypatch):
-    """``experiments/train_policy.py`` as a module."""
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "train_policy.py"
-    monkeypatch.syspath_prepend(str(path.parent))  # its `common` import, as when run as a script
-    spec = importlib.util.spec_from_file_location("train_policy", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+@pytest.fixture(scope="module")
+def train_policy():
+    return load_experiment("train_policy")
 
 
-def test_train_policy_time_shares_keep_every_round(monkeypatch):
-    deadline = _train_policy(monkeypatch).round_deadline
+def test_train_policy_time_shares_keep_every_round(train_policy):
+    deadline = train_policy.round_deadline
     assert deadline(100.0, [300, 100], 20.0) == 60.0  # 3/4 of the 80 s left after the reserve
     assert deadline(100.0, [100], 20.0) == 80.0  # the last round takes all that is left
     assert deadline(10.0, [100, 100], 20.0) == 0.0  # over budget: no training, never negative
 
 
-def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_path, monkeypatch):
+def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_path, train_policy):
     """``train_policy.py --init`` reads a run's checkpoint from the .tar it came back as."""
     import tarfile
 
-    train_policy = _train_policy(monkeypatch)
     trained = jax.tree.map(lambda x: x + 0.5, params)
     models.save_params(tmp_path / "policy_small", trained)
     with tarfile.open(tmp_path / "run.tar", "w") as archive:

@@ -79,7 +79,7 @@ def _funnel(xy_err):
 
 
 def _waypoint(state: EnvState):
-    """The current phase's (grasp-point target [3], yaw target, gripper command)."""
+    """The current phase's (grasp-point target [3], gripper command)."""
     scene = load_scene()
     data = state.data
     ee = data.qpos[0:3]
@@ -154,7 +154,7 @@ def _waypoint(state: EnvState):
             ),
         ),
     )
-    return target, data.ctrl[3], grip
+    return target, grip
 
 
 def expert_chunk(state: EnvState, key: jax.Array, horizon: int = 10) -> Float[Array, "H 7"]:
@@ -169,18 +169,14 @@ def expert_chunk(state: EnvState, key: jax.Array, horizon: int = 10) -> Float[Ar
       ``[H, 7]`` float32 actions in ``[-1, 1]``.
     """
     del key
-    target, yaw_target, grip = _waypoint(state)
-    start = (state.data.ctrl[0:3], state.data.ctrl[3])
+    target, grip = _waypoint(state)
 
-    def one(carry, _):
-        pos, yaw = carry
+    def one(pos, _):
         dpos = jnp.clip((target - pos) / controller.POS_SCALE, -1.0, 1.0)
-        dyaw = jnp.clip((yaw_target - yaw) / controller.YAW_SCALE, -1.0, 1.0)
-        action = jnp.concatenate([dpos, jnp.zeros(2), dyaw[None], grip[None]])
-        new = (pos + dpos * controller.POS_SCALE, yaw + dyaw * controller.YAW_SCALE)
-        return new, action.astype(jnp.float32)
+        action = jnp.concatenate([dpos, jnp.zeros(3), grip[None]])  # roll, pitch, yaw held
+        return pos + dpos * controller.POS_SCALE, action.astype(jnp.float32)
 
-    _, actions = jax.lax.scan(one, start, None, length=horizon)
+    _, actions = jax.lax.scan(one, state.data.ctrl[0:3], None, length=horizon)
     return actions
 
 
