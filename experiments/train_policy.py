@@ -352,15 +352,20 @@ def main(argv=None) -> dict:
     out = pathlib.Path(args.out or ROOT / "depthcache_jax" / "checkpoints" / saved_model.name)
     models.save_params(out, state.ema, overwrite=True)
     (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
+
+    def archive():  # before the held-out run too, so a command cut short still returns weights
+        if args.archive:
+            with tarfile.open(args.archive, "w") as tar:
+                tar.add(out, arcname=out.name)
+
+    archive()
     if args.heldout_seeds:
         info["heldout"] = heldout_success(
             names, saved_model.name, out, args.heldout_seeds, max_steps
         )
         info["wall_s"] = round(time.perf_counter() - start_all, 1)
         (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
-    if args.archive:
-        with tarfile.open(args.archive, "w") as archive:
-            archive.add(out, arcname=out.name)
+        archive()
     results = pathlib.Path(args.results)
     if not args.small:
         results.mkdir(parents=True, exist_ok=True)
