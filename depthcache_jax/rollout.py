@@ -182,11 +182,74 @@ def make_loop_config(
     return dataclasses.replace(cfg, num_calls=num_calls or cfg.calls_per_episode)
 
 
-def instruction_tokens(cfg: LoopConfig, tokenizer=None) -> tuple[jax.Array, jax.Array]:
-    """``(text_tokens [L], text_mask [L])`` of the task instruction (built-in tokenizer)."""
+def instruction_tokens(
+    cfg: LoopConfig, tokenizer=None, task=None
+) -> tuple[jax.Array, jax.Array]:
+    """``(text_tokens [L], text_mask [L])`` of the instruction of ``task`` (default ``cfg.task``;
+    built-in tokenizer)."""
     tokenizer = models.BuiltinTokenizer() if tokenizer is None else tokenizer
-    tokens, mask = tokenizer.encode(cfg.task.instruction, max_len=cfg.model.max_token_len)
+    task = cfg.task if task is None else task
+    tokens, mask = tokenizer.encode(task.instruction, max_len=cfg.model.max_token_len)
     return jnp.asarray(tokens, jnp.int32), jnp.asarray(mask, bool)
+
+
+@struct.dataclass
+class TaskSpec:
+    """One environment's task as data: one compiled loop serves every task of the scene.
+
+    The tasks of `sim` differ only in their plan, the push switch and the episode length (their
+    step, observe and success code is shared, and the plan travels in the `sim.EnvState`), so
+    passing a `TaskSpec` per environment (``vmap`` over it, with each task's instruction as the
+    ``text``) evaluates several tasks in one compile. Build with `task_spec`.
+
+    Attributes:
+      plan_obj: ``[3]`` int32 cube index per stage (``-1`` unused).
+      plan_dest: ``[3]`` int32 destination per stage (``-1`` bin, ``k`` on cube ``k``).
+      perturb: bool, the one-off push is armed.
+      episode_calls: int32 model calls per episode before a forced reset.
+    """
+
+    plan_obj: jax.Array
+    plan_dest: jax.Array
+    perturb: jax.Array
+    episode_calls: jax.Array
+
+
+def task_spec(cfg: LoopConfig, task=None) -> TaskSpec:
+    """The `TaskSpec` of ``task`` (a `sim.Task` or a task name; default ``cfg.task``) in the loop
+    of ``cfg``: its episode lasts ``⌈task.max_steps / cfg.execute⌉`` calls (``cfg.episode_calls``
+    when set). A name is built like ``cfg.task`` (resolution, sensor, substeps; default length).
+
+    Raises:
+      ValueError: ``task`` renders or simulates differently from ``cfg.task`` (resolution, sensor,
+        shadows, substeps or cameras): one compiled loop cannot serve both.
+    """
+    if task is None:
+        task = cfg.task
+    elif isinstance(task, str):
+        base = cfg.task
+        task = sim.make(
+            task,
+            resolution=base.resolution,
+            sensor=base.sensor,
+            shadows=base.shadows,
+            n_substeps=base.n_substeps,
+        )
+    shared = ("resolution", "sensor", "shadows", "n_substeps", "cameras")
+    for name in shared:
+        mine, base = getattr(task, name), getattr(cfg.task, name)
+        if mine != base:
+            raise ValueError(
+                f"task_spec: task {task.name!r} has {name}={mine!r}, the loop's task "
+                f"{cfg.task.name!r} has {base!r}; one compiled loop needs them equal"
+            )
+    calls = cfg.episode_calls or -(-task.max_steps // cfg.execute)
+    return TaskSpec(
+        plan_obj=jnp.asarray(task.plan_obj, jnp.int32),
+        plan_dest=jnp.asarray(task.plan_dest, jnp.int32),
+        perturb=jnp.asarray(task.perturb, bool),
+        episode_calls=jnp.asarray(calls, jnp.int32),
+    )
 
 
 @struct.dataclass
@@ -202,6 +265,7 @@ class LoopState:
       episode: int32 episodes finished so far.
       call: int32 model calls made in the current episode.
       total_calls: int32 model calls made since `init_loop`.
+      task: the environment's `TaskSpec` (every episode of the environment is of this task).
     """
 
     env: Any
@@ -212,6 +276,7 @@ class LoopState:
     episode: jax.Array
     call: jax.Array
     total_calls: jax.Array
+    task: TaskSpec
 
 
 @struct.dataclass
@@ -248,10 +313,13 @@ def _reinit_count(compressor_state) -> jax.Array:
     return jnp.zeros((), jnp.int32) if count is None else jnp.asarray(count, jnp.int32)
 
 
-def _fresh(cfg: LoopConfig, key: jax.Array, episode, total_calls) -> LoopState:
+def _fresh(cfg: LoopConfig, key: jax.Array, episode, total_calls, task: TaskSpec) -> LoopState:
     episode_key = jax.random.fold_in(key, episode)
+    env = sim.tasks.reset_state(
+        cfg.task.scene, episode_key, task.plan_obj, task.plan_dest, task.perturb
+    )
     return LoopState(
-        env=cfg.task.reset(episode_key),
+        env=env,
         compressor=cfg.compressor.init(),
         attention=jnp.zeros((cfg.num_tokens,), jnp.float32),
         chunk=jnp.zeros((cfg.model.action_horizon, SIM_ACTION_DIM), jnp.float32),
@@ -259,12 +327,14 @@ def _fresh(cfg: LoopConfig, key: jax.Array, episode, total_calls) -> LoopState:
         episode=jnp.asarray(episode, jnp.int32),
         call=jnp.zeros((), jnp.int32),
         total_calls=jnp.asarray(total_calls, jnp.int32),
+        task=task,
     )
 
 
-def init_loop(cfg: LoopConfig, key: jax.Array) -> LoopState:
-    """The loop's state before the first call: episode 0 of the environment seeded by ``key``."""
-    return _fresh(cfg, key, 0, 0)
+def init_loop(cfg: LoopConfig, key: jax.Array, task: TaskSpec | None = None) -> LoopState:
+    """The loop's state before the first call: episode 0 of the environment seeded by ``key``,
+    of ``task`` (default ``task_spec(cfg)``, the loop's own task)."""
+    return _fresh(cfg, key, 0, 0, task_spec(cfg) if task is None else task)
 
 
 def observe_frame(cfg: LoopConfig, params, loop: LoopState) -> tuple[Frame, Any]:
@@ -359,7 +429,7 @@ def advance(
 ) -> tuple[LoopState, StepRecord]:
     """Book-keeping after a call: the record and the auto-reset ``where(done, fresh, current)``."""
     call = loop.call + 1
-    done = success | (call >= cfg.calls_per_episode)
+    done = success | (call >= loop.task.episode_calls)
     total = loop.total_calls + 1
     current = loop.replace(
         env=env,
@@ -369,7 +439,7 @@ def advance(
         call=call,
         total_calls=total,
     )
-    fresh = _fresh(cfg, loop.key, loop.episode + 1, total)
+    fresh = _fresh(cfg, loop.key, loop.episode + 1, total, loop.task)
     record = StepRecord(
         num_tokens=count,
         kept=kept,
@@ -406,7 +476,9 @@ def loop_step(cfg: LoopConfig, params, text, loop: LoopState) -> tuple[LoopState
     )
 
 
-def rollout(cfg: LoopConfig, params, text, key: jax.Array) -> tuple[LoopState, StepRecord]:
+def rollout(
+    cfg: LoopConfig, params, text, key: jax.Array, task: TaskSpec | None = None
+) -> tuple[LoopState, StepRecord]:
     """``cfg.num_calls`` model calls of the closed loop inside one ``lax.scan``.
 
     Args:
@@ -414,13 +486,16 @@ def rollout(cfg: LoopConfig, params, text, key: jax.Array) -> tuple[LoopState, S
       params: the model params.
       text: ``(text_tokens [L], text_mask [L])`` from `instruction_tokens`.
       key: the environment's PRNG key (``vmap`` over keys for many environments).
+      task: the environment's `TaskSpec` (default the loop's own task). ``vmap`` over specs and
+        their instructions (``text``) runs several tasks in one compile; give ``cfg`` the
+        ``num_calls`` of the longest.
 
     Returns:
       ``(final LoopState, records)``: a `StepRecord` with a leading ``[num_calls]`` axis.
     """
     return jax.lax.scan(
         lambda loop, _: loop_step(cfg, params, text, loop),
-        init_loop(cfg, key),
+        init_loop(cfg, key, task),
         None,
         length=cfg.num_calls,
     )

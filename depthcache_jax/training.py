@@ -121,11 +121,13 @@ def make_task_bank(
 def reset_task(bank: TaskBank, task_id: jax.Array, key: jax.Array) -> sim.EnvState:
     """A fresh episode of task ``task_id`` (traced): the plan and push switch come from the bank."""
     table = bank.arrays()
-    state = sim_tasks.reset_state(
-        bank.template.scene, key, table["plan_obj"][task_id], table["plan_dest"][task_id], True
+    return sim_tasks.reset_state(
+        bank.template.scene,
+        key,
+        table["plan_obj"][task_id],
+        table["plan_dest"][task_id],
+        table["perturb"][task_id],
     )
-    push = table["perturb"][task_id]
-    return state.replace(push_vec=state.push_vec * push, pushed=~push)
 
 
 def failure_phase(scene, state: sim.EnvState, perturbed_task: jax.Array) -> jax.Array:

@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from models_reference import random_params  # noqa: E402
 
-from depthcache_jax import compressors, models  # noqa: E402
+from depthcache_jax import compressors, models, sim  # noqa: E402
 from depthcache_jax.models.config import tiny_config  # noqa: E402
 from depthcache_jax.rollout import (  # noqa: E402
     LoopConfig,
@@ -25,6 +25,7 @@ from depthcache_jax.rollout import (  # noqa: E402
     loop_views,
     make_loop_config,
     rollout,
+    task_spec,
 )
 
 RESOLUTION = 32
@@ -220,3 +221,43 @@ def test_the_model_gets_the_configured_position_ids(setup):
         rule_cfg = dataclasses.replace(cfg, positions=rule)
         chunk, *_ = act(rule_cfg, params, text, tokens, mask, patch_ids, jnp.ones(num, int), key)
         np.testing.assert_allclose(np.asarray(chunk), want, rtol=1e-6, atol=1e-6, err_msg=rule)
+
+
+def test_one_compile_runs_every_task_from_its_task_spec(setup):
+    """A `TaskSpec` per environment (with its instruction as the text): one compiled rollout runs
+    several tasks, each with its own plan and episode length, and a vmap over tasks equals each
+    environment run alone."""
+    cfg, params, _ = setup
+    cfg = dataclasses.replace(cfg, episode_calls=None)  # each task's own length
+    stack = sim.make("stack", resolution=RESOLUTION, max_steps=10)  # 2 calls of 5 actions
+    place = sim.make("pick_place", resolution=RESOLUTION, max_steps=15)  # 3 calls
+    specs = [task_spec(cfg, stack), task_spec(cfg, place)]
+    texts = [instruction_tokens(cfg, task=stack), instruction_tokens(cfg, task=place)]
+    assert not np.array_equal(texts[0][0], texts[1][0])
+    key = jax.random.key(1)
+    batched = jax.jit(jax.vmap(rollout, in_axes=(None, None, 0, None, 0)), static_argnums=0)
+    stacked = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
+    final, records = jax.device_get(batched(cfg, params, stacked(texts), key, stacked(specs)))
+    np.testing.assert_array_equal(records.episode, [[0, 0, 1, 1, 2], [0, 0, 0, 1, 1]])
+    np.testing.assert_array_equal(final.env.plan_obj, [stack.plan_obj, place.plan_obj])
+    np.testing.assert_array_equal(final.env.plan_dest, [stack.plan_dest, place.plan_dest])
+
+    traced = []
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def alone(cfg, text, spec):
+        traced.append(1)
+        return rollout(cfg, params, text, key, spec)
+
+    for index, (text, spec) in enumerate(zip(texts, specs, strict=True)):
+        _, single = jax.device_get(alone(cfg, text, spec))
+        _assert_records_close(jax.tree.map(lambda x, i=index: x[i], records), single)
+    assert len(traced) == 1, "the spec is data: one compile serves both tasks"
+
+
+def test_task_spec_rejects_a_task_the_loop_cannot_render(setup):
+    cfg, _, _ = setup
+    spec = task_spec(cfg, "perturb")  # by name: built like the loop's task
+    assert bool(spec.perturb) and int(spec.episode_calls) == 2  # the loop's episode_calls
+    with pytest.raises(ValueError, match=r"task_spec: task 'stack' has resolution=\(64, 64\)"):
+        task_spec(cfg, sim.make("stack", resolution=64))

@@ -185,8 +185,12 @@ def _yaw_quat(yaw):
     )
 
 
-def reset_state(scene: Scene, key: jax.Array, plan_obj, plan_dest, push: bool) -> EnvState:
-    """Randomised initial state for a plan (see the module docstring for the randomisation)."""
+def reset_state(scene: Scene, key: jax.Array, plan_obj, plan_dest, push) -> EnvState:
+    """Randomised initial state for a plan (see the module docstring for the randomisation).
+
+    ``plan_obj``, ``plan_dest`` and ``push`` (arm the one-off push) may be traced, so one compiled
+    reset serves every task of the scene (`depthcache_jax.rollout.TaskSpec`).
+    """
     k_cell, k_jit, k_yaw, k_push_dir, k_push_mag, k_state = jax.random.split(key, 6)
     cells = jax.random.permutation(k_cell, GRID_X.size * GRID_Y.size)[:3]
     xy = jnp.stack([jnp.asarray(GRID_X)[cells // 3], jnp.asarray(GRID_Y)[cells % 3]], -1)
@@ -210,7 +214,8 @@ def reset_state(scene: Scene, key: jax.Array, plan_obj, plan_dest, push: bool) -
 
     angle = jax.random.uniform(k_push_dir, (), minval=-jnp.pi, maxval=jnp.pi)
     mag = jax.random.uniform(k_push_mag, (), minval=PUSH_RANGE[0], maxval=PUSH_RANGE[1])
-    push_vec = jnp.stack([jnp.cos(angle), jnp.sin(angle)]) * mag * float(push)
+    push = jnp.asarray(push, bool)
+    push_vec = jnp.stack([jnp.cos(angle), jnp.sin(angle)]) * mag * push.astype(jnp.float32)
     plan_obj = jnp.asarray(plan_obj, jnp.int32)
     return EnvState(
         data=data,
@@ -218,7 +223,7 @@ def reset_state(scene: Scene, key: jax.Array, plan_obj, plan_dest, push: bool) -
         plan_dest=jnp.asarray(plan_dest, jnp.int32),
         push_obj=plan_obj[0],
         push_vec=push_vec.astype(jnp.float32),
-        pushed=jnp.asarray(not push),
+        pushed=~push,
         step=jnp.zeros((), jnp.int32),
         key=k_state,
     )
