@@ -182,13 +182,11 @@ def make_loop_config(
     return dataclasses.replace(cfg, num_calls=num_calls or cfg.calls_per_episode)
 
 
-def instruction_tokens(
-    cfg: LoopConfig, tokenizer=None, task=None
-) -> tuple[jax.Array, jax.Array]:
+def instruction_tokens(cfg: LoopConfig, tokenizer=None, task=None) -> tuple[jax.Array, jax.Array]:
     """``(text_tokens [L], text_mask [L])`` of the instruction of ``task`` (default ``cfg.task``;
     built-in tokenizer)."""
     tokenizer = models.BuiltinTokenizer() if tokenizer is None else tokenizer
-    task = cfg.task if task is None else task
+    task = loop_task(cfg, task)
     tokens, mask = tokenizer.encode(task.instruction, max_len=cfg.model.max_token_len)
     return jnp.asarray(tokens, jnp.int32), jnp.asarray(mask, bool)
 
@@ -215,18 +213,18 @@ class TaskSpec:
     episode_calls: jax.Array
 
 
-def task_spec(cfg: LoopConfig, task=None) -> TaskSpec:
-    """The `TaskSpec` of ``task`` (a `sim.Task` or a task name; default ``cfg.task``) in the loop
-    of ``cfg``: its episode lasts ``⌈task.max_steps / cfg.execute⌉`` calls (``cfg.episode_calls``
-    when set). A name is built like ``cfg.task`` (resolution, sensor, substeps; default length).
+def loop_task(cfg: LoopConfig, task=None):
+    """``task`` as a `sim.Task` that the loop of ``cfg`` can run: a `sim.Task` is checked, a task
+    name is built like ``cfg.task`` (resolution, sensor, shadows, substeps; the task's own default
+    length), None is ``cfg.task``.
 
     Raises:
       ValueError: ``task`` renders or simulates differently from ``cfg.task`` (resolution, sensor,
         shadows, substeps or cameras): one compiled loop cannot serve both.
     """
     if task is None:
-        task = cfg.task
-    elif isinstance(task, str):
+        return cfg.task
+    if isinstance(task, str):
         base = cfg.task
         task = sim.make(
             task,
@@ -243,6 +241,18 @@ def task_spec(cfg: LoopConfig, task=None) -> TaskSpec:
                 f"task_spec: task {task.name!r} has {name}={mine!r}, the loop's task "
                 f"{cfg.task.name!r} has {base!r}; one compiled loop needs them equal"
             )
+    return task
+
+
+def task_spec(cfg: LoopConfig, task=None) -> TaskSpec:
+    """The `TaskSpec` of ``task`` (`loop_task`: a `sim.Task`, a task name, or None for
+    ``cfg.task``) in the loop of ``cfg``: its episode lasts ``⌈task.max_steps / cfg.execute⌉``
+    calls (``cfg.episode_calls`` when set).
+
+    Raises:
+      ValueError: from `loop_task`, for a task the loop cannot render.
+    """
+    task = loop_task(cfg, task)
     calls = cfg.episode_calls or -(-task.max_steps // cfg.execute)
     return TaskSpec(
         plan_obj=jnp.asarray(task.plan_obj, jnp.int32),

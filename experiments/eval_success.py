@@ -48,20 +48,25 @@ import functools  # noqa: E402
 
 from common import device_tag, run_record, write_results  # noqa: E402
 
-from depthcache_jax import compressors, rollout, sharding  # noqa: E402
-from depthcache_jax.cli import parse_overrides, resolve_loop  # noqa: E402
+from depthcache_jax import compressors, rollout, sharding, sim  # noqa: E402
+from depthcache_jax.cli import default_checkpoint, parse_overrides, resolve_loop  # noqa: E402
 
 
 @functools.cache
-def batched_rollout(cfg, mesh, chunk: int):
-    """``vmap(rollout)`` over keys in chunks, split over ``mesh``: jitted once per argument set."""
+def batched_rollout(cfg, mesh, chunk: int, per_env_task: bool = False):
+    """``vmap(rollout)`` over keys in chunks, split over ``mesh``: jitted once per argument set.
+    With ``per_env_task`` the arguments are ``(params, text, key, task)``, the last three per
+    environment (`rollout.TaskSpec`: several tasks in one compile)."""
+    if per_env_task:
+        fn = lambda params, text, key, task: rollout.rollout(cfg, params, text, key, task)  # noqa: E731
+        return sharding.data_parallel(fn, mesh, in_axes=(None, 0, 0, 0), chunk=chunk)
     return sharding.data_parallel(
         functools.partial(rollout.rollout, cfg), mesh, in_axes=(None, None, 0), chunk=chunk
     )
 
 
 def rollout_seeds(
-    cfg, params, text, keys, mesh, chunk: int | None = None
+    cfg, params, text, keys, mesh, chunk: int | None = None, tasks=None
 ) -> tuple[rollout.StepRecord, dict]:
     """The records of ``vmap(rollout)`` over ``keys`` on ``mesh`` (padding run, then dropped).
 
@@ -70,20 +75,25 @@ def rollout_seeds(
       keys: ``[S]`` one PRNG key per environment.
       mesh: a `sharding.make_mesh` mesh.
       chunk: environments per vmap; default `sharding.default_chunk` (independent of ``mesh``).
+      tasks: optional ``[S]`` stacked `rollout.TaskSpec`, one per environment; then ``text`` is
+        per environment too (``[S, L]`` tokens and mask).
 
     Returns:
       ``(records, timing)``: host `StepRecord` with leading ``[S, num_calls]`` axes; ``timing``
       holds ``compile_s``, ``run_s`` and the padded batch (``rows``, ``per_device``, ``chunk``).
     """
     chunk = sharding.default_chunk(keys.shape[0]) if chunk is None else int(chunk)
-    padded, size = sharding.pad_batch(keys, mesh, chunk)
-    params, text = sharding.replicate((params, text), mesh)
+    per_env = (keys,) if tasks is None else (text, keys, tasks)
+    padded, size = sharding.pad_batch(per_env, mesh, chunk)
     padded = sharding.shard_batch(padded, mesh)
+    shared = (params,) if tasks is not None else (params, text)
+    shared = sharding.replicate(shared, mesh)
+    args = (*shared, *padded)
     start = time.perf_counter()
-    compiled = batched_rollout(cfg, mesh, chunk).lower(params, text, padded).compile()
+    compiled = batched_rollout(cfg, mesh, chunk, tasks is not None).lower(*args).compile()
     compile_s = time.perf_counter() - start
     start = time.perf_counter()
-    _, records = jax.block_until_ready(compiled(params, text, padded))
+    _, records = jax.block_until_ready(compiled(*args))
     run_s = time.perf_counter() - start
     rows = int(padded.shape[0])
     timing = {
@@ -133,6 +143,52 @@ def evaluate(
     mesh = sharding.make_mesh(1) if mesh is None else mesh
     keys = jax.random.split(jax.random.key(base_seed), seeds)
     records, timing = rollout_seeds(cfg, params, text, keys, mesh, chunk)
+    return summarize(cfg, records, timing, mesh, cfg.calls_per_episode)
+
+
+def evaluate_tasks(
+    cfg, params, tasks, seeds: int, base_seed: int, mesh=None, chunk: int | None = None
+) -> dict[str, dict]:
+    """One compressor on several tasks in **one compile**: each task's `rollout.TaskSpec` and
+    instruction per environment (`rollout.task_spec`), ``seeds`` environments per task with the
+    keys `evaluate` gives them, the scan as long as the longest task's episode.
+
+    Args:
+      cfg: the `rollout.LoopConfig` (its task sets the rendering; its compressor runs).
+      tasks: `sim.Task` objects or task names (built like ``cfg.task``).
+
+    Returns:
+      ``{task name: evaluate's summary}``; the compile and run time are the shared call's
+      (``tasks_in_compile`` says how many shared it).
+    """
+    mesh = sharding.make_mesh(1) if mesh is None else mesh
+    tasks = [rollout.loop_task(cfg, t) for t in tasks]
+    specs = [rollout.task_spec(cfg, t) for t in tasks]
+    texts = [rollout.instruction_tokens(cfg, task=t) for t in tasks]
+    calls = [int(s.episode_calls) for s in specs]
+    cfg = dataclasses.replace(cfg, num_calls=max(calls))
+
+    def repeat(trees):
+        return jax.tree.map(lambda *xs: np.repeat(np.stack(xs), seeds, axis=0), *trees)
+
+    keys = jax.random.split(jax.random.key(base_seed), seeds)
+    keys = jax.numpy.concatenate([keys] * len(tasks))
+    records, timing = rollout_seeds(
+        cfg, params, repeat(texts), keys, mesh, chunk, tasks=repeat(specs)
+    )
+    out = {}
+    for index, task in enumerate(tasks):
+        rows = jax.tree.map(lambda x, i=index: x[i * seeds : (i + 1) * seeds], records)
+        out[task.name] = summarize(cfg, rows, timing, mesh, calls[index], rows=len(tasks) * seeds)
+        out[task.name]["tasks_in_compile"] = len(tasks)
+    return out
+
+
+def summarize(cfg, records, timing, mesh, calls_per_episode: int, rows: int | None = None) -> dict:
+    """Success, tokens, re-inits and chunk change over episode 0 of each environment's records
+    (``[S, num_calls]``), with the run's timing (``rows``: environments the timed call ran)."""
+    seeds = int(records.episode.shape[0])
+    rows = seeds if rows is None else rows
     run_s = timing["run_s"]
     first = records.episode == 0  # [seeds, calls]
     success = (records.success & first).any(axis=1)
@@ -147,24 +203,32 @@ def evaluate(
         "chunk_change": chunk_change(np.asarray(records.actions), first, cfg.execute),
         "tokens_per_call_mean": float(tokens.mean()),
         "retention_rho": float(tokens.mean() / cfg.num_tokens),
-        "calls_per_episode": cfg.calls_per_episode,
+        "calls_per_episode": calls_per_episode,
         "devices": mesh.size,
         "per_device_batch": timing["per_device"],
         "chunk": timing["chunk"],
-        "padding_envs": timing["rows"] - seeds,
+        "padding_envs": timing["rows"] - rows,
         "compile_s": timing["compile_s"],
         "run_s": run_s,
         # Every env runs num_calls calls (one episode, auto-reset after an early success).
-        "episodes_per_s": seeds / run_s,
-        "ms_per_call_per_env": run_s * 1e3 / (seeds * cfg.num_calls),
+        "episodes_per_s": rows / run_s,
+        "ms_per_call_per_env": run_s * 1e3 / (rows * cfg.num_calls),
     }
 
 
 def main(argv=None) -> dict:
+    """Runs the evaluation; returns the result of ``--task``, or with ``--tasks`` a dict of the
+    result per task (each also written to its own file)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="pick_place")
+    parser.add_argument(
+        "--tasks",
+        default=None,
+        help="comma-separated tasks, or 'all', run together: one compile per compressor for all "
+        "of them (a `retention` matched by --match-rho compiles per task); one file per task",
+    )
     parser.add_argument("--compressors", default="identity,depthcache")
-    parser.add_argument("--seeds", type=int, default=4)
+    parser.add_argument("--seeds", type=int, default=4, help="seeds (environments) per task")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", default="policy_small", choices=("policy_small", "tiny"))
     parser.add_argument("--checkpoint", default=None)
@@ -190,7 +254,7 @@ def main(argv=None) -> dict:
         "--match-rho",
         action="store_true",
         help="run depthcache first, then every compressor with a `retention` field (the baselines) "
-        "at DepthCache's measured rho, unless --set gives one",
+        "at DepthCache's measured rho for that task, unless --set gives one",
     )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
@@ -201,50 +265,98 @@ def main(argv=None) -> dict:
         parser.error(str(error))
     if args.seeds < 1 or (args.chunk is not None and args.chunk < 1):
         parser.error(f"--seeds {args.seeds} / --chunk {args.chunk}: need at least 1")
+    task_names = [args.task]
+    if args.tasks is not None:
+        task_names = list(sim.TASK_NAMES) if args.tasks == "all" else args.tasks.split(",")
+        task_names = [t.strip() for t in task_names if t.strip()]
+        unknown = sorted(set(task_names) - set(sim.TASK_NAMES))
+        if unknown or not task_names:
+            parser.error(f"--tasks {args.tasks!r}: unknown {unknown}; known: {sim.TASK_NAMES}")
+        args.task = task_names[0]
+    if args.checkpoint is None and len(task_names) > 1:
+        found = {str(default_checkpoint(args.model, t)) for t in task_names}
+        if len(found) > 1:
+            parser.error(
+                f"--tasks: the default checkpoints differ per task ({sorted(found)}); give one "
+                "multi-task --checkpoint or run the tasks one by one"
+            )
     model, params, note, names, base = resolve_loop(args)
     print(f"policy: {note}", flush=True)
-    text = rollout.instruction_tokens(base)
+    tasks = [
+        sim.make(t, resolution=base.task.resolution, max_steps=args.max_steps) for t in task_names
+    ]
     overrides = parse_overrides(args.set)
     if args.match_rho:
         names = ["depthcache", *(n for n in names if n != "depthcache")]
-    results = {}
+    results = {t.name: {} for t in tasks}
     for name in names:
         compressor = compressors.get(name)
         fields = {f.name for f in dataclasses.fields(compressor.config)}
         chosen = {k: v for k, v in overrides.items() if k in fields}
-        if args.match_rho and "retention" in fields and "retention" not in chosen:
-            chosen["retention"] = round(results["depthcache"]["retention_rho"], 4)
-        compressor = compressor.replace(**chosen)
-        cfg = rollout.make_loop_config(base.task, model, compressor, execute=args.execute)
-        results[name] = evaluate(cfg, params, text, args.seeds, args.seed, mesh, args.chunk)
-        results[name]["overrides"] = chosen
-        r = results[name]
-        print(
-            f"{name:>20s}: success {r['successes']}/{r['seeds']}, tokens/call "
-            f"{r['tokens_per_call_mean']:.1f} (rho {r['retention_rho']:.3f}), compile "
-            f"{r['compile_s']:.1f} s, run {r['run_s']:.1f} s "
-            f"({r['episodes_per_s']:.2f} episodes/s on {mesh.size} device(s))",
-            flush=True,
+        matched = args.match_rho and "retention" in fields and "retention" not in chosen
+        if matched or len(tasks) == 1:  # a compile per task
+            for task in tasks:
+                settings = dict(chosen)
+                if matched:
+                    settings["retention"] = round(
+                        results[task.name]["depthcache"]["retention_rho"], 4
+                    )
+                cfg = rollout.make_loop_config(
+                    task, model, compressor.replace(**settings), execute=args.execute
+                )
+                text = rollout.instruction_tokens(cfg)
+                r = evaluate(cfg, params, text, args.seeds, args.seed, mesh, args.chunk)
+                results[task.name][name] = r | {"overrides": settings}
+                report(name, task.name, r, mesh)
+        else:  # one compile for every task
+            cfg = rollout.make_loop_config(
+                tasks[0], model, compressor.replace(**chosen), execute=args.execute
+            )
+            together = evaluate_tasks(cfg, params, tasks, args.seeds, args.seed, mesh, args.chunk)
+            for task, r in together.items():
+                results[task][name] = r | {"overrides": chosen}
+                report(name, task, r, mesh)
+    written = {
+        task.name: write_task(
+            args, argv, task, model, note, overrides, results[task.name], mesh, base.num_tokens
         )
+        for task in tasks
+    }
+    return written if args.tasks is not None else written[args.task]
+
+
+def report(name: str, task: str, r: dict, mesh) -> None:
+    print(
+        f"{name:>20s} {task}: success {r['successes']}/{r['seeds']}, tokens/call "
+        f"{r['tokens_per_call_mean']:.1f} (rho {r['retention_rho']:.3f}), compile "
+        f"{r['compile_s']:.1f} s, run {r['run_s']:.1f} s "
+        f"({r['episodes_per_s']:.2f} episodes/s on {mesh.size} device(s))",
+        flush=True,
+    )
+
+
+def write_task(args, argv, task, model, note, overrides, results: dict, mesh, num_tokens) -> dict:
+    """``eval_success_<task>_<device>[_x<N>].{json,md}`` for one task; returns its record."""
     device = jax.devices()[0]
+    names = list(results)
     result = {
         **run_record("eval_success", __file__, argv),
         "devices": mesh.size,
         "processes": jax.process_count(),
-        "task": args.task,
-        "instruction": base.task.instruction,
+        "task": task.name,
+        "instruction": task.instruction,
         "policy": model.name,
         "weights": note,
         "execute": args.execute,
         "compressor_overrides": overrides,
-        "num_tokens_total": base.num_tokens,
+        "num_tokens_total": num_tokens,
         "results": results,
     }
     tag = device_tag(device)
     tag += f"_x{mesh.size}" if mesh.size > 1 else ""
-    stem = os.path.join(args.out, f"eval_success_{args.task}_{tag}")
+    stem = os.path.join(args.out, f"eval_success_{task.name}_{tag}")
     lines = [
-        f"# eval_success: {args.task} on {device.device_kind}",
+        f"# eval_success: {task.name} on {device.device_kind}",
         "",
         f"- command: `{result['command']}`",
         f"- git commit: `{result['git_commit']}`",
@@ -254,10 +366,11 @@ def main(argv=None) -> dict:
         "env(s) dropped)",
         f"- date: {result['date']}",
         f"- policy: {model.name}; {note}",
-        f"- {base.num_tokens} image tokens uncompressed; {args.execute} actions per model call",
+        f"- {num_tokens} image tokens uncompressed; {args.execute} actions per model call",
         "",
         "Success over episode 0 of every seed, with its 95 % Wilson interval; re-inits: eq. (4) "
-        "firings per episode; chunk Δ: mean |a| change between consecutive chunks' overlap.",
+        "firings per episode; chunk Δ: mean |a| change between consecutive chunks' overlap. "
+        "Compile and run times marked * are one call shared by several tasks (--tasks).",
         "",
         "| compressor | settings | success | 95 % CI | tokens/call | ρ | re-inits/ep | chunk Δ | "
         "compile s | run s | episodes/s | ms/call/env |",
@@ -266,11 +379,12 @@ def main(argv=None) -> dict:
     for name, r in results.items():
         settings = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "default"
         low, high = r["success_ci95"]
+        shared = "*" if r.get("tasks_in_compile", 1) > 1 else ""
         lines.append(
             f"| {name} | {settings} | {r['successes']}/{r['seeds']} ({r['success_rate']:.2f}) | "
             f"[{low:.2f}, {high:.2f}] | {r['tokens_per_call_mean']:.1f} | "
             f"{r['retention_rho']:.3f} | {r['reinits_per_episode']:.2f} | "
-            f"{r['chunk_change']:.3f} | {r['compile_s']:.1f} | {r['run_s']:.1f} | "
+            f"{r['chunk_change']:.3f} | {r['compile_s']:.1f}{shared} | {r['run_s']:.1f}{shared} | "
             f"{r['episodes_per_s']:.2f} | {r['ms_per_call_per_env']:.2f} |"
         )
     write_results(stem, result, lines)
