@@ -95,7 +95,7 @@ def rollout_seeds(
     start = time.perf_counter()
     _, records = jax.block_until_ready(compiled(*args))
     run_s = time.perf_counter() - start
-    rows = int(padded.shape[0])
+    rows = int(jax.tree.leaves(padded)[0].shape[0])
     timing = {
         "compile_s": compile_s,
         "run_s": run_s,

@@ -32,3 +32,36 @@ def test_chunk_change_compares_the_overlap_of_consecutive_calls(ev):
     # Pairs: seed 0: 3 pairs of 0; seed 1: (0,1) = 1, (1,2) = 1 → mean 2/5.
     assert abs(change - 2 / 5) < 1e-6
     assert np.isnan(ev.chunk_change(actions, first, horizon))  # nothing left unexecuted
+
+
+#: Summary keys that describe the call rather than the episodes.
+TIMING_KEYS = ("compile_s", "run_s", "episodes_per_s", "ms_per_call_per_env", "padding_envs")
+TIMING_KEYS += ("tasks_in_compile", "per_device_batch", "chunk")
+
+
+@pytest.mark.slow
+def test_tasks_in_one_compile_equal_each_task_alone(ev):
+    """`evaluate_tasks`: each task's rows get its own seeds, plan and episode length, and summarize
+    as `evaluate` of that task alone does (the same keys)."""
+
+    import jax
+
+    from depthcache_jax import models, rollout, sim
+    from depthcache_jax.models.config import tiny_config
+
+    model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
+    place = sim.make("pick_place", resolution=16, max_steps=10)  # 2 calls of 5 actions
+    stack = sim.make("stack", resolution=16, max_steps=15)  # 3 calls
+    cfg = rollout.make_loop_config(place, model, "identity")
+    params = models.init_params(model, jax.random.key(0))
+    together = ev.evaluate_tasks(cfg, params, [place, stack], 2, 7)
+    assert list(together) == ["pick_place", "stack"]
+    assert [r["calls_per_episode"] for r in together.values()] == [2, 3]
+    assert {r["tasks_in_compile"] for r in together.values()} == {2}
+    stack_cfg = rollout.make_loop_config(stack, model, "identity")
+    alone = ev.evaluate(stack_cfg, params, rollout.instruction_tokens(stack_cfg), 2, 7)
+    drop = lambda r: {k: v for k, v in r.items() if k not in TIMING_KEYS}  # noqa: E731
+    got, want = drop(together["stack"]), drop(alone)
+    assert got.keys() == want.keys()
+    for key in want:
+        assert got[key] == pytest.approx(want[key], rel=1e-5, nan_ok=True), key
