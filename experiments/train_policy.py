@@ -94,28 +94,30 @@ def round_deadline(time_left: float, steps_left: list[int], reserve: float) -> f
 def heldout_success(names, model_name: str, checkpoint, seeds: int, max_steps=None) -> dict:
     """Uncompressed success of the saved checkpoint per task, by `eval_success` itself: the
     receding-horizon loop of `depthcache_jax.rollout` on ``split(key(0))`` seeds, which training
-    never uses (its seeds fold ``--seed`` with the round). One compile per task."""
+    never uses (its seeds fold ``--seed`` with the round). One compile for all tasks
+    (`eval_success.evaluate_tasks`)."""
     import eval_success
 
-    from depthcache_jax import rollout
+    from depthcache_jax import sim
     from depthcache_jax.cli import resolve_loop
 
+    request = argparse.Namespace(
+        task=names[0],
+        model=model_name,
+        checkpoint=str(checkpoint),
+        execute=None,
+        compressors="identity",
+        max_steps=max_steps,
+        sim_resolution=None,
+        seed=0,
+    )
+    _, params, note, _, base = resolve_loop(request)
+    tasks = [sim.make(t, resolution=base.task.resolution, max_steps=max_steps) for t in names]
+    together = eval_success.evaluate_tasks(base, params, tasks, seeds, 0)
     out = {}
-    for task in names:
-        request = argparse.Namespace(
-            task=task,
-            model=model_name,
-            checkpoint=str(checkpoint),
-            execute=None,
-            compressors="identity",
-            max_steps=max_steps,
-            sim_resolution=None,
-            seed=0,
-        )
-        _, params, note, _, base = resolve_loop(request)
-        r = eval_success.evaluate(base, params, rollout.instruction_tokens(base), seeds, 0)
-        keep = ("seeds", "successes", "success_rate", "success_ci95", "compile_s", "run_s")
-        out[task] = {k: r[k] for k in keep} | {"weights": note}
+    keep = ("seeds", "successes", "success_rate", "success_ci95", "compile_s", "run_s")
+    for task, r in together.items():
+        out[task] = {k: r[k] for k in keep} | {"weights": note, "tasks_in_compile": len(names)}
         low, high = r["success_ci95"]
         print(
             f"held-out {task}: {r['successes']}/{seeds} ({r['success_rate']:.3f}, 95 % CI "
