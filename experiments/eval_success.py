@@ -8,6 +8,12 @@ compile and run wall time, episodes per second. The policy is the trained checkp
 (``checkpoints/<model>_<task>``) when present, else random weights (then success is meaningless,
 and the result file says so).
 
+``--tasks a,b`` (or ``all``) runs several tasks in one compile per compressor: each environment
+carries its task as data (`depthcache_jax.rollout.TaskSpec`: plan, push switch, episode length)
+and its own instruction, the scan lasts the longest task's episode, and each task's seeds are
+those it gets alone (`evaluate_tasks`). A baseline run at DepthCache's ρ (``--match-rho``) has a
+token count per task, so it compiles per task.
+
 ``--devices N`` (default: every device JAX sees) splits the environments over a 1-D mesh of N
 devices (`depthcache_jax.sharding`: ``shard_map`` of ``vmap(rollout)`` per device). A device runs
 its environments as vmaps of ``--chunk`` (default ``⌈seeds / all devices⌉``, the same for every
@@ -20,6 +26,8 @@ with command, commit, device and date.
 
 Usage:
   python experiments/eval_success.py --seeds 4 --compressors identity,depthcache          # CPU
+  JAX_PLATFORMS=cuda python experiments/eval_success.py --tasks all --seeds 128 --match-rho \
+      --compressors identity,depthcache,fastv,tome_uniform,random,pool2x2                 # GPU
   JAX_PLATFORMS=cuda python experiments/eval_success.py --seeds 64 \\
       --compressors identity,depthcache,tome_uniform,random,pool2x2,fastv                 # GPU
   JAX_PLATFORMS=cuda python experiments/eval_success.py --seeds 512 --devices 8 ...       # 8 GPUs
