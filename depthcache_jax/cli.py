@@ -372,6 +372,23 @@ def default_checkpoint(model_name: str, task: str, package_dir=None):
     return legacy if legacy.is_dir() or not in_repo.is_dir() else in_repo
 
 
+def shared_checkpoint(model_name: str, tasks, package_dir=None) -> None:
+    """Checks that `default_checkpoint` gives one checkpoint for all of ``tasks`` (one multi-task
+    policy, or none at all), as a run of several tasks in one compile needs.
+
+    Raises:
+      SystemExit: the tasks would load different (existing) checkpoints.
+    """
+    import pathlib
+
+    found = {str(default_checkpoint(model_name, t, package_dir)) for t in tasks}
+    if len(found) > 1 and any(pathlib.Path(f).is_dir() for f in found):
+        raise SystemExit(
+            f"--tasks: the default checkpoints differ per task ({sorted(found)}); give one "
+            "multi-task --checkpoint or run the tasks one by one"
+        )
+
+
 def _policy(args):
     """``(model config, params, note)``: the trained checkpoint when there is one, else random."""
     import pathlib

@@ -57,7 +57,7 @@ import functools  # noqa: E402
 from common import device_tag, run_record, write_results  # noqa: E402
 
 from depthcache_jax import compressors, rollout, sharding, sim  # noqa: E402
-from depthcache_jax.cli import default_checkpoint, parse_overrides, resolve_loop  # noqa: E402
+from depthcache_jax.cli import parse_overrides, resolve_loop, shared_checkpoint  # noqa: E402
 
 
 @functools.cache
@@ -281,13 +281,8 @@ def main(argv=None) -> dict:
         if unknown or not task_names:
             parser.error(f"--tasks {args.tasks!r}: unknown {unknown}; known: {sim.TASK_NAMES}")
         args.task = task_names[0]
-    if args.checkpoint is None and len(task_names) > 1:
-        found = {str(default_checkpoint(args.model, t)) for t in task_names}
-        if len(found) > 1:
-            parser.error(
-                f"--tasks: the default checkpoints differ per task ({sorted(found)}); give one "
-                "multi-task --checkpoint or run the tasks one by one"
-            )
+    if args.checkpoint is None:
+        shared_checkpoint(args.model, task_names)
     model, params, note, names, base = resolve_loop(args)
     print(f"policy: {note}", flush=True)
     tasks = [

@@ -1,6 +1,7 @@
 """Issue 9's sweeps in one driver: success versus ρ per compressor, DepthCache's r_max and η = 1/W,
-and the eq. (4) variants. Every point is one `eval_success.evaluate` (``vmap(rollout)`` over
-``--seeds`` held-out seeds, the loop `eval_success` runs).
+and the eq. (4) variants. Every point is one `eval_success.evaluate_tasks` (``vmap(rollout)`` over
+``--seeds`` held-out seeds per task, every task of ``--tasks`` in the same compile, the loop
+`eval_success` runs).
 
 Sweeps (``--sweeps``, any of):
 
@@ -14,7 +15,7 @@ Sweeps (``--sweeps``, any of):
   re-inits per episode, ρ and success.
 
 Each point is a new compile (the settings are static config fields: they set shapes and loop
-structure), about 40 s for policy_small on an H100, so a GPU command holds a few dozen points:
+structure; the tasks share it), about 40 s for policy_small on an H100, so a GPU command holds a few dozen points:
 the driver stops starting new points after ``--budget-s`` and rewrites its files after every point,
 so whatever ran comes back.
 
@@ -48,8 +49,8 @@ sys.path.insert(0, str(ROOT))
 import eval_success  # noqa: E402
 from common import device_tag, run_record, write_results  # noqa: E402
 
-from depthcache_jax import compressors, rollout  # noqa: E402
-from depthcache_jax.cli import resolve_loop  # noqa: E402
+from depthcache_jax import compressors, rollout, sim  # noqa: E402
+from depthcache_jax.cli import resolve_loop, shared_checkpoint  # noqa: E402
 
 SWEEPS = ("curve", "r_max", "eta", "reinit")
 REINIT_CHANGES = ("absolute", "increase", "unoccluded")
@@ -204,7 +205,7 @@ def plot(task: str, rows: list[dict], path: pathlib.Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None, evaluate=eval_success.evaluate) -> dict:
+def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="pick_place,perturb")
     parser.add_argument("--sweeps", default=",".join(SWEEPS))
@@ -243,18 +244,22 @@ def main(argv=None, evaluate=eval_success.evaluate) -> dict:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"sweep_success_{device_tag(device)}"
-    for task in names(args.tasks):
-        args.task, args.compressors = task, "identity"
-        model, params, note, _, base = resolve_loop(args)
-        result.update(policy=model.name, weights=note, execute=args.execute)
-        text = rollout.instruction_tokens(base)
-        rows = result["tasks"].setdefault(task, [])
-        for point in points:
-            if time.perf_counter() - start > args.budget_s:
-                result["not_run"].append(f"{task}: {point.label}")
-                continue
-            cfg = loop_config(base, model, point, args.execute)
-            r = evaluate(cfg, params, text, args.seeds, args.seed)
+    tasks = names(args.tasks)
+    args.task, args.compressors = tasks[0], "identity"
+    if args.checkpoint is None:
+        shared_checkpoint(args.model, tasks)
+    model, params, note, _, base = resolve_loop(args)
+    result.update(policy=model.name, weights=note, execute=args.execute)
+    sims = [sim.make(t, resolution=base.task.resolution, max_steps=args.max_steps) for t in tasks]
+    for point in points:
+        if time.perf_counter() - start > args.budget_s:
+            result["not_run"].append(point.label)
+            continue
+        cfg = loop_config(base, model, point, args.execute)
+        together = evaluate_tasks(cfg, params, sims, args.seeds, args.seed)
+        for task in tasks:
+            r = together[task]
+            rows = result["tasks"].setdefault(task, [])
             rows.append(
                 {
                     "sweep": point.sweep,
@@ -269,8 +274,8 @@ def main(argv=None, evaluate=eval_success.evaluate) -> dict:
                 f"{r['chunk_change']:.3f}, re-inits {r['reinits_per_episode']:.2f}",
                 flush=True,
             )
-            write_results(str(stem), result, render(result))
             plot(task, rows, out / f"sweep_success_{task}_{device_tag(device)}.png")
+        write_results(str(stem), result, render(result))
     write_results(str(stem), result, render(result))
     return result
 

@@ -163,3 +163,18 @@ def test_default_checkpoint_prefers_the_shipped_multi_task_policy(tmp_path, monk
     (tmp_path / "repo" / "checkpoints" / "policy_small_sort").mkdir(parents=True)
     found = default_checkpoint("policy_small", "sort", package)
     assert found == tmp_path / "repo" / "checkpoints" / "policy_small_sort"
+
+
+def test_tasks_run_together_only_on_one_shared_checkpoint(tmp_path, monkeypatch):
+    from depthcache_jax.cli import shared_checkpoint
+
+    package = tmp_path / "repo" / "depthcache_jax"
+    monkeypatch.chdir(tmp_path)
+    shared_checkpoint("policy_small", ["pick_place", "sort"], package)  # none: random weights
+    shipped = package / "checkpoints" / "policy_small"
+    (shipped / "params").mkdir(parents=True)
+    (shipped / "policy.json").write_text(json.dumps({"tasks": ["pick_place", "sort"]}))
+    shared_checkpoint("policy_small", ["pick_place", "sort"], package)  # one multi-task policy
+    (tmp_path / "repo" / "checkpoints" / "policy_small_stack").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="default checkpoints differ per task"):
+        shared_checkpoint("policy_small", ["pick_place", "stack"], package)

@@ -1,7 +1,7 @@
 """`experiments/sweep_success.py` wiring on CPU: which config every point evaluates, files and plots.
 
-The evaluation itself (`eval_success.evaluate`, one compile per point) is covered by the sharding
-tests; here a recording stand-in takes its place, so the module compiles nothing.
+The evaluation itself (`eval_success.evaluate_tasks`, one compile per point for all tasks) is
+covered by test_eval_success and the sharding tests; here a recording stand-in takes its place, so the module compiles nothing.
 """
 
 import json
@@ -40,21 +40,26 @@ def test_plan_lists_each_point_once_in_order(sweep):
 def test_every_point_evaluates_its_own_config(sweep, tmp_path):
     seen = []
 
-    def fake_evaluate(cfg, params, text, seeds, seed):
+    def fake_evaluate(cfg, params, tasks, seeds, seed):
         seen.append(cfg.compressor)
+        assert [t.name for t in tasks] == ["pick_place", "perturb"]
+        assert {t.max_steps for t in tasks} == {10}
         rho = getattr(cfg.compressor.config, "retention", 0.6)
         return {
-            "seeds": seeds, "successes": 1, "success_rate": 0.5, "success_ci95": (0.1, 0.9),
-            "tokens_per_call_mean": 32 * rho, "retention_rho": rho, "chunk_change": 0.1,
-            "reinits_per_episode": 0.0, "compile_s": 0.0,
+            t.name: {
+                "seeds": seeds, "successes": 1, "success_rate": 0.5, "success_ci95": (0.1, 0.9),
+                "tokens_per_call_mean": 32 * rho, "retention_rho": rho, "chunk_change": 0.1,
+                "reinits_per_episode": 0.0, "compile_s": 0.0,
+            }
+            for t in tasks
         }  # fmt: skip
 
     argv = [
-        "--model", "tiny", "--tasks", "pick_place", "--seeds", "2", "--max-steps", "10",
+        "--model", "tiny", "--tasks", "pick_place,perturb", "--seeds", "2", "--max-steps", "10",
         "--sweeps", "curve,eta,reinit", "--rhos", "0.5", "--r-max", "0.9", "--etas", "1.0",
         "--curve-compressors", "tome_uniform", "--out", str(tmp_path),
     ]  # fmt: skip
-    result = sweep.main(argv, evaluate=fake_evaluate)
+    result = sweep.main(argv, evaluate_tasks=fake_evaluate)
     names = [c.name for c in seen]
     assert (
         names
@@ -67,9 +72,11 @@ def test_every_point_evaluates_its_own_config(sweep, tmp_path):
     assert [c.config.reinit_change for c in seen[5:]] == ["absolute", "increase", "unoccluded"]
     saved = json.loads((tmp_path / "sweep_success_cpu.json").read_text())
     assert len(saved["tasks"]["pick_place"]) == 8 and saved == json.loads(json.dumps(result))
+    assert len(saved["tasks"]["perturb"]) == 8  # one call per point served both tasks
     page = (tmp_path / "sweep_success_cpu.md").read_text()
     assert "| eta | depthcache | merge_window=1 |" in page and "git commit" in page
-    assert (tmp_path / "sweep_success_pick_place_cpu.png").stat().st_size > 10_000
+    for task in ("pick_place", "perturb"):
+        assert (tmp_path / f"sweep_success_{task}_cpu.png").stat().st_size > 10_000
 
 
 def test_budget_stops_new_points_and_says_so(sweep, tmp_path):
@@ -77,7 +84,7 @@ def test_budget_stops_new_points_and_says_so(sweep, tmp_path):
     result = sweep.main(
         ["--model", "tiny", "--tasks", "pick_place", "--max-steps", "10", "--sweeps", "reinit",
          "--budget-s", "0", "--out", str(tmp_path)],
-        evaluate=lambda *a: calls.append(a),
+        evaluate_tasks=lambda *a: calls.append(a),
     )  # fmt: skip
     assert not calls and len(result["not_run"]) == 3
     assert "Not run" in (tmp_path / "sweep_success_cpu.md").read_text()
