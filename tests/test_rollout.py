@@ -223,36 +223,28 @@ def test_the_model_gets_the_configured_position_ids(setup):
         np.testing.assert_allclose(np.asarray(chunk), want, rtol=1e-6, atol=1e-6, err_msg=rule)
 
 
-def test_one_compile_runs_every_task_from_its_task_spec(setup):
-    """A `TaskSpec` per environment (with its instruction as the text): one compiled rollout runs
-    several tasks, each with its own plan and episode length, and a vmap over tasks equals each
-    environment run alone."""
-    cfg, params, _ = setup
-    cfg = dataclasses.replace(cfg, episode_calls=None)  # each task's own length
-    stack = sim.make("stack", resolution=RESOLUTION, max_steps=10)  # 2 calls of 5 actions
-    place = sim.make("pick_place", resolution=RESOLUTION, max_steps=15)  # 3 calls
-    specs = [task_spec(cfg, stack), task_spec(cfg, place)]
-    texts = [instruction_tokens(cfg, task=stack), instruction_tokens(cfg, task=place)]
-    assert not np.array_equal(texts[0][0], texts[1][0])
-    key = jax.random.key(1)
-    batched = jax.jit(jax.vmap(rollout, in_axes=(None, None, 0, None, 0)), static_argnums=0)
-    stacked = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
-    final, records = jax.device_get(batched(cfg, params, stacked(texts), key, stacked(specs)))
-    np.testing.assert_array_equal(records.episode, [[0, 0, 1, 1, 2], [0, 0, 0, 1, 1]])
-    np.testing.assert_array_equal(final.env.plan_obj, [stack.plan_obj, place.plan_obj])
-    np.testing.assert_array_equal(final.env.plan_dest, [stack.plan_dest, place.plan_dest])
-
+def test_one_compile_runs_every_task_from_its_task_spec(setup, scanned):
+    """A `TaskSpec` (with its instruction as the text) is data: one compiled rollout runs any task
+    with its own plan and episode length, and the loop's own task through a spec is the default
+    rollout exactly."""
+    cfg, params, text = setup
+    key = jax.random.key(1)  # the seed of `scanned`
     traced = []
 
     @functools.partial(jax.jit, static_argnums=0)
-    def alone(cfg, text, spec):
+    def run(cfg, text, spec):
         traced.append(1)
         return rollout(cfg, params, text, key, spec)
 
-    for index, (text, spec) in enumerate(zip(texts, specs, strict=True)):
-        _, single = jax.device_get(alone(cfg, text, spec))
-        _assert_records_close(jax.tree.map(lambda x, i=index: x[i], records), single)
+    _, own = jax.device_get(run(cfg, text, task_spec(cfg)))
+    _assert_records_close(own, scanned[1])
+    stack = sim.make("stack", resolution=RESOLUTION)
+    spec = task_spec(cfg, stack).replace(episode_calls=jnp.int32(3))
+    final, records = jax.device_get(run(cfg, instruction_tokens(cfg, task=stack), spec))
     assert len(traced) == 1, "the spec is data: one compile serves both tasks"
+    np.testing.assert_array_equal(records.episode, [0, 0, 0, 1, 1])  # 3-call episodes
+    np.testing.assert_array_equal(final.env.plan_obj, stack.plan_obj)
+    np.testing.assert_array_equal(final.env.plan_dest, stack.plan_dest)
 
 
 def test_task_spec_rejects_a_task_the_loop_cannot_render(setup):
