@@ -63,22 +63,37 @@ def setup():
     return cfg, params, text
 
 
-@pytest.fixture(scope="module")
-def scanned(setup):
-    cfg, params, text = setup
-    return jax.device_get(_jitted_rollout(cfg, params, text, jax.random.key(1)))
+_batched_rollout = jax.jit(jax.vmap(rollout, in_axes=(None, None, None, 0)), static_argnums=0)
+#: The environments of the module's one batched rollout (one compile serves every test).
+SEEDS = (1, 2)
 
 
 @pytest.fixture(scope="module")
-def looped(setup):
+def batched(setup):
     cfg, params, text = setup
-    loop = init_loop(cfg, jax.random.key(1))
+    keys = jnp.stack([jax.random.key(seed) for seed in SEEDS])
+    return jax.device_get(_batched_rollout(cfg, params, text, keys))
+
+
+@pytest.fixture(scope="module")
+def scanned(batched):
+    """Environment 0 (seed 1) of the batched rollout."""
+    return jax.tree.map(lambda x: x[0], batched)
+
+
+def _python_loop(cfg, params, text, seed):
+    loop = init_loop(cfg, jax.random.key(seed))
     states, records = [loop], []
     for _ in range(CALLS):
         loop, record = _jitted_step(cfg, params, text, loop)
         states.append(loop)
         records.append(record)
     return jax.device_get(states), jax.device_get(records)
+
+
+@pytest.fixture(scope="module")
+def looped(setup):
+    return _python_loop(*setup, SEEDS[0])
 
 
 def _assert_records_close(a, b):
@@ -125,24 +140,23 @@ def test_auto_reset_gives_a_fresh_state(setup, looped):
             assert int(after.call) == int(states[index].call) + 1
 
 
-def test_no_retrace_across_episodes(setup, looped):
+def test_no_retrace_across_episodes(setup, looped, batched):
     cfg, params, text = setup
     # `looped` made 5 calls over 3 episodes through one jitted step.
     assert len(_TRACED) == 1
     traces = models.pi05.TRACES["sample_actions"]
-    _jitted_rollout(cfg, params, text, jax.random.key(5))  # new seed: cached
+    keys = jnp.stack([jax.random.key(5), jax.random.key(6)])
+    _batched_rollout(cfg, params, text, keys)  # new seeds: cached
     _jitted_step(cfg, params, text, init_loop(cfg, jax.random.key(5)))
     assert len(_TRACED) == 1 and models.pi05.TRACES["sample_actions"] == traces
 
 
-def test_vmap_equals_loop_over_environments(setup, scanned):
-    cfg, params, text = setup
-    keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
-    batched = jax.jit(jax.vmap(rollout, in_axes=(None, None, None, 0)), static_argnums=0)
-    _, records = jax.device_get(batched(cfg, params, text, keys))
-    _, second = jax.device_get(_jitted_rollout(cfg, params, text, jax.random.key(2)))
-    for index, single in enumerate([scanned[1], second]):
-        _assert_records_close(jax.tree.map(lambda x, i=index: x[i], records), single)
+def test_vmap_equals_loop_over_environments(setup, batched, looped):
+    _, records = batched
+    _, second = _python_loop(*setup, SEEDS[1])  # the step compiled for `looped`
+    for index, single in enumerate([looped[1], second]):
+        stacked = jax.tree.map(lambda *xs: np.stack(xs), *single)
+        _assert_records_close(jax.tree.map(lambda x, i=index: x[i], records), stacked)
     # Different seeds, different scenes.
     assert not np.allclose(records.actions[0], records.actions[1])
 
@@ -224,9 +238,9 @@ def test_the_model_gets_the_configured_position_ids(setup):
 
 
 def test_one_compile_runs_every_task_from_its_task_spec(setup, scanned):
-    """A `TaskSpec` (with its instruction as the text) is data: one compiled rollout runs any task
-    with its own plan and episode length, and the loop's own task through a spec is the default
-    rollout exactly."""
+    """A `TaskSpec` (with its instruction as the text) is data: one compiled (unbatched) rollout
+    runs any task with its own plan and episode length, and the loop's own task through a spec
+    is the default (batched) rollout's environment."""
     cfg, params, text = setup
     key = jax.random.key(1)  # the seed of `scanned`
     traced = []
