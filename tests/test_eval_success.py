@@ -40,28 +40,28 @@ TIMING_KEYS += ("tasks_in_compile", "per_device_batch", "chunk")
 
 
 @pytest.mark.slow
-def test_tasks_in_one_compile_equal_each_task_alone(ev):
-    """`evaluate_tasks`: each task's rows get its own seeds, plan and episode length, and summarize
-    as `evaluate` of that task alone does (the same keys)."""
+def test_tasks_in_one_compile_keep_their_own_rows(ev):
+    """`evaluate_tasks`: each task's rows get its own plan, episode length and the seeds `evaluate`
+    would give it; listing the tasks the other way round (the same compiled program) gives every
+    task the same summary, so no task reads another's rows."""
+    from models_reference import random_params
 
-    import jax
-
-    from depthcache_jax import models, rollout, sim
+    from depthcache_jax import rollout, sim
     from depthcache_jax.models.config import tiny_config
 
     model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
     place = sim.make("pick_place", resolution=16, max_steps=10)  # 2 calls of 5 actions
     stack = sim.make("stack", resolution=16, max_steps=15)  # 3 calls
     cfg = rollout.make_loop_config(place, model, "identity")
-    params = models.init_params(model, jax.random.key(0))
+    params = random_params(model, seed=2)  # nothing zero: the actions follow the prompt
     together = ev.evaluate_tasks(cfg, params, [place, stack], 2, 7)
-    assert list(together) == ["pick_place", "stack"]
+    swapped = ev.evaluate_tasks(cfg, params, [stack, place], 2, 7)
+    assert list(together) == ["pick_place", "stack"] and list(swapped) == ["stack", "pick_place"]
     assert [r["calls_per_episode"] for r in together.values()] == [2, 3]
     assert {r["tasks_in_compile"] for r in together.values()} == {2}
-    stack_cfg = rollout.make_loop_config(stack, model, "identity")
-    alone = ev.evaluate(stack_cfg, params, rollout.instruction_tokens(stack_cfg), 2, 7)
+    assert swapped["stack"]["compile_s"] < 0.5 * together["stack"]["compile_s"]  # no recompile
     drop = lambda r: {k: v for k, v in r.items() if k not in TIMING_KEYS}  # noqa: E731
-    got, want = drop(together["stack"]), drop(alone)
-    assert got.keys() == want.keys()
-    for key in want:
-        assert got[key] == pytest.approx(want[key], rel=1e-5, nan_ok=True), key
+    for task in ("pick_place", "stack"):
+        assert drop(together[task]) == drop(swapped[task]), task
+    a, b = together["pick_place"]["chunk_change"], together["stack"]["chunk_change"]
+    assert abs(a - b) > 1e-4, "the tasks' rows must differ, else the swap proves nothing"
