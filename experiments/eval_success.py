@@ -292,6 +292,15 @@ def main(argv=None) -> dict:
     if args.match_rho:
         names = ["depthcache", *(n for n in names if n != "depthcache")]
     results = {t.name: {} for t in tasks}
+
+    def write() -> dict:  # after every compressor, so a run cut short keeps what it measured
+        return {
+            task.name: write_task(
+                args, argv, task, model, note, overrides, results[task.name], mesh, base.num_tokens
+            )
+            for task in tasks
+        }
+
     for name in names:
         compressor = compressors.get(name)
         fields = {f.name for f in dataclasses.fields(compressor.config)}
@@ -319,12 +328,7 @@ def main(argv=None) -> dict:
             for task, r in together.items():
                 results[task][name] = r | {"overrides": chosen}
                 report(name, task, r, mesh)
-    written = {
-        task.name: write_task(
-            args, argv, task, model, note, overrides, results[task.name], mesh, base.num_tokens
-        )
-        for task in tasks
-    }
+        written = write()
     return written if args.tasks is not None else written[args.task]
 
 
