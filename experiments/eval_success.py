@@ -294,12 +294,30 @@ def main(argv=None) -> dict:
     results = {t.name: {} for t in tasks}
 
     def write() -> dict:  # after every compressor, so a run cut short keeps what it measured
-        return {
+        written = {
             task.name: write_task(
                 args, argv, task, model, note, overrides, results[task.name], mesh, base.num_tokens
             )
             for task in tasks
         }
+        if len(tasks) > 1:
+            tag = device_tag(jax.devices()[0]) + (f"_x{mesh.size}" if mesh.size > 1 else "")
+            record = run_record("eval_success", __file__, argv) | {"weights": note}
+            summary = summary_table(results, seeds=args.seeds)
+            record |= {"summary": summary}
+            lines = [
+                "# eval_success summary: success per task and Δ vs uncompressed (Tables I / III)",
+                "",
+                f"- command: `{record['command']}`",
+                f"- git commit: `{record['git_commit']}`",
+                f"- device: {mesh.size} x {jax.devices()[0].device_kind}",
+                f"- date: {record['date']}",
+                f"- policy: {model.name}; {note}",
+                "",
+                *render_summary(summary),
+            ]
+            write_results(os.path.join(args.out, f"eval_success_summary_{tag}"), record, lines)
+        return written
 
     for name in names:
         compressor = compressors.get(name)
@@ -330,6 +348,65 @@ def main(argv=None) -> dict:
                 report(name, task, r, mesh)
         written = write()
     return written if args.tasks is not None else written[args.task]
+
+
+def summary_table(results: dict[str, dict[str, dict]], seeds: int) -> dict:
+    """Per compressor: success per task, the mean over the tasks and its change against
+    ``identity`` in percentage points, with ρ per task and its mean (the shape of the paper's
+    Tables I and III). ``results`` is ``{task: {compressor: evaluate's summary}}``; a compressor
+    missing on some task (a run cut short) gets no mean.
+
+    >>> r = lambda s, rho: {"success_rate": s, "retention_rho": rho}
+    >>> table = summary_table({"a": {"identity": r(1.0, 1.0), "x": r(0.5, 0.5)},
+    ...                        "b": {"identity": r(0.5, 1.0), "x": r(0.5, 0.7)}}, seeds=2)
+    >>> table["rows"]["x"]["mean_success"], table["rows"]["x"]["delta_pp"]
+    (0.5, -25.0)
+    """
+    tasks = list(results)
+    names = list(dict.fromkeys(n for task in tasks for n in results[task]))
+    rows = {}
+    for name in names:
+        per = {t: results[t][name] for t in tasks if name in results[t]}
+        row = {
+            "success": {t: r["success_rate"] for t, r in per.items()},
+            "rho": {t: r["retention_rho"] for t, r in per.items()},
+            "mean_success": None,
+            "mean_rho": None,
+            "delta_pp": None,
+        }
+        if len(per) == len(tasks):
+            row["mean_success"] = float(np.mean(list(row["success"].values())))
+            row["mean_rho"] = float(np.mean(list(row["rho"].values())))
+        rows[name] = row
+    base = rows.get("identity", {}).get("mean_success")
+    for row in rows.values():
+        if base is not None and row["mean_success"] is not None:
+            row["delta_pp"] = round(100.0 * (row["mean_success"] - base), 2)
+    return {"tasks": tasks, "seeds_per_task": seeds, "rows": rows}
+
+
+def render_summary(summary: dict) -> list[str]:
+    """The markdown table of `summary_table`."""
+    tasks = summary["tasks"]
+    lines = [
+        f"Success rate over {summary['seeds_per_task']} held-out seeds per task (ρ in brackets); "
+        "Δ: mean success minus the uncompressed (identity) mean, in percentage points.",
+        "",
+        "| compressor | " + " | ".join(tasks) + " | mean SR | Δ (pp) | mean ρ |",
+        "|---|" + "---|" * (len(tasks) + 3),
+    ]
+    fmt = lambda x, spec: "–" if x is None else format(x, spec)  # noqa: E731
+    for name, row in summary["rows"].items():
+        cells = [
+            f"{row['success'][t]:.3f} ({row['rho'][t]:.2f})" if t in row["success"] else "–"
+            for t in tasks
+        ]
+        delta = "–" if row["delta_pp"] is None else f"{row['delta_pp']:+.1f}"
+        lines.append(
+            f"| {name} | " + " | ".join(cells) + f" | {fmt(row['mean_success'], '.3f')} | "
+            f"{delta} | {fmt(row['mean_rho'], '.3f')} |"
+        )
+    return lines
 
 
 def report(name: str, task: str, r: dict, mesh) -> None:

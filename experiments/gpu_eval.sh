@@ -9,7 +9,8 @@
 # git-ignored .ckpt/ (carry [".whl", ".ckpt"]), passed as the first argument:
 #   run(command="bash experiments/gpu_eval.sh .ckpt/policy_small.tar <commit>",
 #       carry=[".whl", ".ckpt"], timeout_s=600)
-# Writes under $OUT: results/eval_success_<task>_<gpu>.{json,md} (4 tasks),
+# Writes under $OUT: results/eval_success_<task>_<gpu>.{json,md} (4 tasks) and the summary table
+# results/eval_success_summary_<gpu>.{json,md} (Tables I / III shape),
 # results/sweep_success_<gpu>.{json,md} and its plots, all as one results.tar, and gpu_eval.log.
 set -uo pipefail
 cd "$(dirname "$0")/.."

@@ -34,6 +34,25 @@ def test_chunk_change_compares_the_overlap_of_consecutive_calls(ev):
     assert np.isnan(ev.chunk_change(actions, first, horizon))  # nothing left unexecuted
 
 
+def test_summary_table_means_and_deltas_against_identity(ev):
+    r = lambda s, rho: {"success_rate": s, "retention_rho": rho}  # noqa: E731
+    results = {
+        "pick_place": {"identity": r(1.0, 1.0), "depthcache": r(0.9, 0.6), "random": r(0.2, 0.6)},
+        "perturb": {"identity": r(0.8, 1.0), "depthcache": r(0.8, 0.7)},  # random cut short
+    }
+    table = ev.summary_table(results, seeds=128)
+    rows = table["rows"]
+    assert table["tasks"] == ["pick_place", "perturb"] and list(rows) == list(results["pick_place"])
+    assert rows["identity"]["delta_pp"] == 0.0
+    assert rows["depthcache"]["mean_success"] == pytest.approx(0.85)
+    assert rows["depthcache"]["delta_pp"] == pytest.approx(-5.0)
+    assert rows["depthcache"]["mean_rho"] == pytest.approx(0.65)
+    assert rows["random"]["mean_success"] is None and rows["random"]["delta_pp"] is None
+    page = "\n".join(ev.render_summary(table))
+    assert "| depthcache | 0.900 (0.60) | 0.800 (0.70) | 0.850 | -5.0 | 0.650 |" in page
+    assert "| random | 0.200 (0.60) | – | – | – | – |" in page
+
+
 #: Summary keys that describe the call rather than the episodes.
 TIMING_KEYS = ("compile_s", "run_s", "episodes_per_s", "ms_per_call_per_env", "padding_envs")
 TIMING_KEYS += ("tasks_in_compile", "per_device_batch", "chunk")
