@@ -91,14 +91,21 @@ def round_deadline(time_left: float, steps_left: list[int], reserve: float) -> f
     return max(0.0, time_left - reserve) * steps_left[0] / max(sum(steps_left), 1)
 
 
-def heldout_success(names, model_name: str, checkpoint, seeds: int, max_steps=None) -> dict:
-    """Uncompressed success of the saved checkpoint per task, by `eval_success` itself: the
-    receding-horizon loop of `depthcache_jax.rollout` on ``split(key(0))`` seeds, which training
-    never uses (its seeds fold ``--seed`` with the round). One compile for all tasks
-    (`eval_success.evaluate_tasks`)."""
+def heldout_success(
+    names, model_name: str, checkpoint, seeds: int, max_steps=None, compressors=("identity",)
+) -> dict:
+    """Success of the saved checkpoint per task, by `eval_success` itself: the receding-horizon
+    loop of `depthcache_jax.rollout` on ``split(key(0))`` seeds, which training never uses (its
+    seeds fold ``--seed`` with the round). One compile per compressor for all tasks
+    (`eval_success.evaluate_tasks`); ``identity`` is the uncompressed success.
+
+    Returns:
+      ``{task: {compressor: summary}}`` (success, interval, ρ, re-inits, timing).
+    """
     import eval_success
 
-    from depthcache_jax import sim
+    from depthcache_jax import compressors as registry
+    from depthcache_jax import rollout, sim
     from depthcache_jax.cli import resolve_loop
 
     request = argparse.Namespace(
@@ -111,19 +118,25 @@ def heldout_success(names, model_name: str, checkpoint, seeds: int, max_steps=No
         sim_resolution=None,
         seed=0,
     )
-    _, params, note, _, base = resolve_loop(request)
+    model, params, note, _, base = resolve_loop(request)
     tasks = [sim.make(t, resolution=base.task.resolution, max_steps=max_steps) for t in names]
-    together = eval_success.evaluate_tasks(base, params, tasks, seeds, 0)
-    out = {}
-    keep = ("seeds", "successes", "success_rate", "success_ci95", "compile_s", "run_s")
-    for task, r in together.items():
-        out[task] = {k: r[k] for k in keep} | {"weights": note, "tasks_in_compile": len(names)}
-        low, high = r["success_ci95"]
-        print(
-            f"held-out {task}: {r['successes']}/{seeds} ({r['success_rate']:.3f}, 95 % CI "
-            f"[{low:.2f}, {high:.2f}])",
-            flush=True,
-        )
+    keep = ("seeds", "successes", "success_rate", "success_ci95", "retention_rho")
+    keep += ("reinits_per_episode", "compile_s", "run_s")
+    out = {task: {} for task in names}
+    for name in compressors:
+        cfg = rollout.make_loop_config(base.task, model, registry.get(name), execute=base.execute)
+        together = eval_success.evaluate_tasks(cfg, params, tasks, seeds, 0)
+        for task, r in together.items():
+            out[task][name] = {k: r[k] for k in keep} | {
+                "weights": note,
+                "tasks_in_compile": len(names),
+            }
+            low, high = r["success_ci95"]
+            print(
+                f"held-out {task} {name}: {r['successes']}/{seeds} ({r['success_rate']:.3f}, "
+                f"95 % CI [{low:.2f}, {high:.2f}]), rho {r['retention_rho']:.3f}",
+                flush=True,
+            )
     return out
 
 
@@ -208,7 +221,12 @@ def main(argv=None) -> dict:
         "--heldout-seeds",
         type=int,
         default=0,
-        help="then run eval_success (identity) on this many held-out seeds per task",
+        help="then run eval_success on this many held-out seeds per task",
+    )
+    parser.add_argument(
+        "--heldout-compressors",
+        default="identity",
+        help="compressors of the held-out evaluation (identity: the uncompressed success)",
     )
     parser.add_argument("--small", action="store_true", help="CPU smoke run: tiny sizes")
     args = parser.parse_args(argv)
@@ -363,7 +381,12 @@ def main(argv=None) -> dict:
     archive()
     if args.heldout_seeds:
         info["heldout"] = heldout_success(
-            names, saved_model.name, out, args.heldout_seeds, max_steps
+            names,
+            saved_model.name,
+            out,
+            args.heldout_seeds,
+            max_steps,
+            [c.strip() for c in args.heldout_compressors.split(",") if c.strip()],
         )
         info["wall_s"] = round(time.perf_counter() - start_all, 1)
         (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
@@ -382,18 +405,20 @@ def heldout_lines(info: dict) -> list[str]:
     if not info.get("heldout"):
         return []
     lines = [
-        "Held-out uncompressed success (`eval_success`, identity, seeds `split(key(0))`, never "
-        "used in training):",
+        "Held-out success (`eval_success`, seeds `split(key(0))`, never used in training; "
+        "identity is the uncompressed policy):",
         "",
-        "| task | success | 95 % CI |",
-        "|---|---|---|",
+        "| task | compressor | success | 95 % CI | ρ | re-inits/ep |",
+        "|---|---|---|---|---|---|",
     ]
-    for task, r in info["heldout"].items():
-        low, high = r["success_ci95"]
-        lines.append(
-            f"| {task} | {r['successes']}/{r['seeds']} ({r['success_rate']:.3f}) | "
-            f"[{low:.2f}, {high:.2f}] |"
-        )
+    for task, by_name in info["heldout"].items():
+        for name, r in by_name.items():
+            low, high = r["success_ci95"]
+            lines.append(
+                f"| {task} | {name} | {r['successes']}/{r['seeds']} ({r['success_rate']:.3f}) | "
+                f"[{low:.2f}, {high:.2f}] | {r['retention_rho']:.3f} | "
+                f"{r['reinits_per_episode']:.2f} |"
+            )
     return [*lines, ""]
 
 

@@ -197,6 +197,18 @@ def test_train_policy_time_shares_keep_every_round(train_policy):
     assert deadline(10.0, [100, 100], 20.0) == 0.0  # over budget: no training, never negative
 
 
+def test_train_policy_heldout_table_has_a_row_per_task_and_compressor(train_policy):
+    row = lambda s, rho: {  # noqa: E731
+        "seeds": 128, "successes": s, "success_rate": s / 128, "success_ci95": [0.8, 0.95],
+        "retention_rho": rho, "reinits_per_episode": 0.5,
+    }  # fmt: skip
+    info = {"heldout": {"stack": {"identity": row(120, 1.0), "depthcache": row(118, 0.61)}}}
+    lines = train_policy.heldout_lines(info)
+    assert "| stack | identity | 120/128 (0.938) | [0.80, 0.95] | 1.000 | 0.50 |" in lines
+    assert "| stack | depthcache | 118/128 (0.922) | [0.80, 0.95] | 0.610 | 0.50 |" in lines
+    assert train_policy.heldout_lines({}) == []
+
+
 def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_path, train_policy):
     """``train_policy.py --init`` reads a run's checkpoint from the .tar it came back as."""
     import tarfile
