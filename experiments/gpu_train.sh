@@ -4,8 +4,10 @@
 # Run on the device machine with `.whl` carried:  bash experiments/gpu_train.sh [extra train flags]
 #
 # Within one ≤ 10-minute command (about 60 s go to the install, JAX start and compiles):
-#   bash experiments/gpu_train.sh --time-budget 300 --heldout-seeds 128
-# trains ≈ 5 minutes, then runs eval_success (identity) on 128 held-out seeds per task (≈ 4 × 45 s).
+#   DEPTHCACHE_COMMIT=<commit>+wt bash experiments/gpu_train.sh --time-budget 330 \
+#     --heldout-seeds 128 --heldout-compressors identity,depthcache --batch 256 --lr 4e-4
+# trains ≈ 5.5 minutes, then runs eval_success on 128 held-out seeds per task for each held-out
+# compressor (all tasks in one compile, ≈ 60 s each).
 # To continue a run, put the .tar that came back in the git-ignored .ckpt/ (carry [".whl", ".ckpt"]):
 #   bash experiments/gpu_train.sh --init .ckpt/policy_small.tar --rounds 0.3:0.1:2000,0:0:2000 ...
 set -euo pipefail
