@@ -238,7 +238,7 @@ def loop_task(cfg: LoopConfig, task=None):
         mine, base = getattr(task, name), getattr(cfg.task, name)
         if mine != base:
             raise ValueError(
-                f"task_spec: task {task.name!r} has {name}={mine!r}, the loop's task "
+                f"loop_task: task {task.name!r} has {name}={mine!r}, the loop's task "
                 f"{cfg.task.name!r} has {base!r}; one compiled loop needs them equal"
             )
     return task

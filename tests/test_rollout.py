@@ -265,5 +265,5 @@ def test_task_spec_rejects_a_task_the_loop_cannot_render(setup):
     cfg, _, _ = setup
     spec = task_spec(cfg, "perturb")  # by name: built like the loop's task
     assert bool(spec.perturb) and int(spec.episode_calls) == 2  # the loop's episode_calls
-    with pytest.raises(ValueError, match=r"task_spec: task 'stack' has resolution=\(64, 64\)"):
+    with pytest.raises(ValueError, match=r"loop_task: task 'stack' has resolution=\(64, 64\)"):
         task_spec(cfg, sim.make("stack", resolution=64))
