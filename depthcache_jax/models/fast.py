@@ -217,7 +217,7 @@ def cudnn_attention_supported(
 @functools.cache
 def _probe_cudnn(q_shape, k_shape, dtype, with_bias) -> bool:
     spec = lambda shape: jax.ShapeDtypeStruct(shape, jnp.dtype(dtype))
-    bias = spec((q_shape[0], 1, q_shape[1], k_shape[1])) if with_bias else None
+    bias = spec((q_shape[0], q_shape[2], q_shape[1], k_shape[1])) if with_bias else None
 
     def attend(q, k, v, b):
         return jax.nn.dot_product_attention(q, k, v, bias=b, scale=1.0, implementation="cudnn")
@@ -329,8 +329,12 @@ def _prefix_attention(config: ModelConfig, q, k, v, mask, key_bias, weight, num_
         bias = jnp.where(allowed, 0.0, jnp.finfo(q.dtype).min / 2)
         if key_bias is not None:
             bias = bias + key_bias[:, None, :]
+        # The bias over every head, not broadcast from one: JAX's vmap rule for the cuDNN call
+        # reshapes the bias to [B, N, T, S] and fails on a head axis of 1 (under vmap, seen on an
+        # H100 with jax 0.11.2).
+        bias = jnp.broadcast_to(bias[:, None], (q.shape[0], heads, *bias.shape[1:]))
         encoded = jax.nn.dot_product_attention(
-            q, k, v, bias=bias[:, None].astype(q.dtype), scale=1.0, implementation="cudnn"
+            q, k, v, bias=bias.astype(q.dtype), scale=1.0, implementation="cudnn"
         )
         stat = None
         if want_stat:  # the statistic from the text query rows alone (a few % of the logits)
