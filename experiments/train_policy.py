@@ -288,6 +288,19 @@ def main(argv=None) -> dict:
     }
     data, losses, steps_done, stopped_early = None, [], 0, False
 
+    # Compiled ahead, so that the first round's collection time (the reserve every later round's
+    # time share is computed from) is collection alone: run 3 counted the ~40 s compile six times
+    # over and left round 0 one update.
+    start = time.perf_counter()
+    collector = collector.lower(
+        state.ema,
+        task_ids,
+        jax.random.split(root_key, args.envs),
+        jnp.float32(1.0),
+        jnp.float32(0.0),
+    ).compile()
+    info["collector_compile_s"] = round(time.perf_counter() - start, 1)
+
     def collect(round_index, beta, noise, ids, params):
         keys = jax.random.split(jax.random.fold_in(root_key, round_index), ids.shape[0])
         start = time.perf_counter()
