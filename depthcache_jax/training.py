@@ -25,8 +25,13 @@ Example (CPU, tiny sizes)::
     bank = make_task_bank(("pick_place", "sort"), resolution=32, max_steps=20)
     collector = make_collector(bank, model, execute=5, num_calls=4)
     data, stats = collector(params, task_ids, keys, beta=1.0, action_noise=0.1)
-    state = init_train_state(model, params, make_optimizer(1e-3, 100))
-    state, loss = train_step(model, optimizer, state, batch, key)
+    optimizer = make_optimizer(1e-3, 100)
+    state = init_train_state(params, optimizer, head=init_aux_head(model, key))  # head optional
+    state, loss = train_step(model, optimizer, state, dataset, text, key, batch=16)
+
+The optional auxiliary head (`init_aux_head`) regresses the hand's and the cubes' positions
+(`scene_targets`, recorded with every sample) from the image tokens; it trains alongside the
+flow-matching loss and is not part of the policy or its checkpoint.
 """
 
 from __future__ import annotations
@@ -169,6 +174,24 @@ def stage_error(scene, state: sim.EnvState) -> jax.Array:
     return jnp.stack([jnp.linalg.norm(ee[:2] - cube[:2]), ee[2] - cube[2], yaw]).astype(jnp.float32)
 
 
+#: Metres per unit of the auxiliary targets (`scene_targets`): offsets on the table are ~0.1-0.5 m.
+AUX_SCALE = 0.1
+
+
+def scene_targets(scene, state: sim.EnvState) -> jax.Array:
+    """``[1 + cubes, 3]`` float32 targets of the auxiliary head, in units of `AUX_SCALE`.
+
+    Row 0: the grasp point relative to the home pose; row ``1 + k``: cube ``k`` (`CUBE_COLORS`
+    order) relative to the grasp point. Both cameras see all of it, so image tokens alone can
+    carry it: where the hand is and where each cube is from the hand, which is what the
+    expert's approach is a function of.
+    """
+    ee = state.data.qpos[0:3]
+    cubes = sim_tasks.cube_positions(scene, state.data) - ee[None]
+    rows = jnp.concatenate([(ee - jnp.asarray(sim_tasks.HOME_EE))[None], cubes], axis=0)
+    return (rows / AUX_SCALE).astype(jnp.float32)
+
+
 @struct.dataclass
 class Samples:
     """Training samples, one per model call (leading axes ``[..]`` flattened by the caller).
@@ -177,11 +200,14 @@ class Samples:
       rgb: tuple per camera of ``[.., H, W, 3]`` uint8 images (`CAMERA_MAP` order).
       chunk: ``[.., H_a, 7]`` float32 expert action chunk for that state (the label).
       task: ``[..]`` int32 task id into the `TaskBank`.
+      aux: ``[.., 1 + cubes, 3]`` float32 `scene_targets` of that state (the auxiliary head's
+        labels; the policy itself never sees them).
     """
 
     rgb: tuple[jax.Array, ...]
     chunk: jax.Array
     task: jax.Array
+    aux: jax.Array
 
 
 @struct.dataclass
@@ -242,6 +268,7 @@ def make_collector(bank: TaskBank, model, *, execute: int, num_calls: int):
             call_key = jax.random.fold_in(jax.random.fold_in(key, 1 << 20), index)
             mix_key, noise_key, sample_key = jax.random.split(call_key, 3)
             obs = template.observe(env)
+            targets = scene_targets(template.scene, env)
             label = expert_chunk(env, sample_key, horizon)
             own = policy_chunk(model, params, text_tokens, text_mask, obs.rgb, sample_key)
             use_expert = jax.random.uniform(mix_key) < beta
@@ -273,7 +300,9 @@ def make_collector(bank: TaskBank, model, *, execute: int, num_calls: int):
                 episode=episode,
                 error=stage_error(template.scene, env),
             )
-            sample = Samples(rgb=tuple(obs.rgb), chunk=label, task=task_id)
+            sample = Samples(
+                rgb=tuple(obs.rgb), chunk=label, task=task_id, aux=targets
+            )
             nxt_env = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh(episode + 1), env)
             carry = (nxt_env, jnp.where(done, episode + 1, episode), jnp.where(done, 0, call))
             return carry, (sample, stats)
@@ -377,14 +406,19 @@ class TrainState:
     Attributes:
       params: the model params being trained.
       ema: exponential moving average of ``params`` (what is evaluated and saved).
-      opt_state: the optax state.
+      opt_state: the optax state (of ``(params, head)``).
       step: int32 updates done.
+      head: the auxiliary head's params (`init_aux_head`), or None (no auxiliary loss). Training
+        only: it is not part of the policy, nor of its checkpoint.
+      aux_loss: float32 auxiliary loss of the last update (0 without a head).
     """
 
     params: Any
     ema: Any
     opt_state: Any
     step: jax.Array
+    head: Any = None
+    aux_loss: jax.Array = None
 
 
 def make_optimizer(lr: float, steps: int, weight_decay: float = 1e-4):
@@ -439,24 +473,78 @@ def init_policy_params(model, key: jax.Array, posemb: str = "sincos") -> dict:
     return dict(params, PaliGemma=dict(params["PaliGemma"], img=img))
 
 
-def init_train_state(params, optimizer) -> TrainState:
-    """Fresh optimiser state; the EMA starts at ``params``."""
+def init_train_state(params, optimizer, head=None) -> TrainState:
+    """Fresh optimiser state over ``(params, head)``; the EMA starts at ``params``."""
     return TrainState(
-        params=params, ema=params, opt_state=optimizer.init(params), step=jnp.zeros((), jnp.int32)
+        params=params,
+        ema=params,
+        opt_state=optimizer.init((params, head)),
+        step=jnp.zeros((), jnp.int32),
+        head=head,
+        aux_loss=jnp.zeros((), jnp.float32),
     )
 
 
-def loss_fn(model, params, rgb: tuple, chunk, text_tokens, text_mask, key) -> jax.Array:
-    """Mean flow-matching loss of a batch: ``rgb`` per camera ``[B, H, W, 3]`` uint8, ``chunk``
-    ``[B, H_a, 7]`` expert actions (zero-padded to the model's action dim), text ``[B, L]``."""
+def init_aux_head(model, key: jax.Array, objects: int = 4) -> dict:
+    """Params of the auxiliary head: ``objects`` attention-pooling queries over the image tokens,
+    each followed by a 1-hidden-layer MLP to 3 numbers (`scene_targets`' rows).
+
+    A readout of "where is each thing" from the tokens SigLIP gives the LLM. Its loss trains the
+    vision tower with a dense, noise-free signal (the sim state) alongside the flow-matching loss,
+    as visuomotor policies trained from scratch commonly do (Levine et al. 2016 pre-train their
+    vision layers on object positions). It reads the projected image tokens only, so the policy's
+    structure and checkpoint stay openpi's.
+    """
+    width = model.prefix_expert.width
+    q, k, h = jax.random.split(key, 3)
+    scale = width**-0.5
+    return {
+        "query": jax.random.normal(q, (objects, width), jnp.float32) * scale,
+        "key": jax.random.normal(k, (width, width), jnp.float32) * scale,
+        "hidden": jax.random.normal(h, (objects, width, width), jnp.float32) * scale,
+        "out": jnp.zeros((objects, width, 3), jnp.float32),
+    }
+
+
+def aux_predict(head: dict, tokens: jax.Array, mask: jax.Array) -> jax.Array:
+    """``[B, objects, 3]`` predictions of the auxiliary head from image ``tokens`` ``[B, N, W]``
+    (``mask`` ``[B, N]``: valid tokens)."""
+    tokens = tokens.astype(jnp.float32)
+    logits = jnp.einsum("qd,bnd->bqn", head["query"], tokens @ head["key"])
+    logits = logits * tokens.shape[-1] ** -0.5
+    logits = jnp.where(mask[:, None, :], logits, jnp.finfo(jnp.float32).min)
+    pooled = jnp.einsum("bqn,bnd->bqd", jax.nn.softmax(logits, axis=-1), tokens)
+    hidden = jax.nn.gelu(jnp.einsum("bqd,qde->bqe", pooled, head["hidden"]))
+    return jnp.einsum("bqe,qeo->bqo", hidden, head["out"])
+
+
+def loss_terms(
+    model, params, head, rgb: tuple, chunk, text_tokens, text_mask, key, targets=None
+) -> tuple[jax.Array, jax.Array]:
+    """``(flow, aux)``: the mean flow-matching loss of a batch and, with a ``head`` and its
+    ``targets`` ``[B, objects, 3]``, the mean squared error of `aux_predict` (else 0).
+
+    ``rgb`` per camera ``[B, H, W, 3]`` uint8, ``chunk`` ``[B, H_a, 7]`` expert actions
+    (zero-padded to the model's action dim), text ``[B, L]``.
+    """
     images = {CAMERA_MAP[c]: image for c, image in zip(sim.CAMERAS, rgb, strict=True)}
     tokens, mask = models.concat_cameras(models.encode_images(model, params, images))
     actions = jnp.zeros((chunk.shape[0], model.action_horizon, model.action_dim), jnp.float32)
     actions = actions.at[:, :, : chunk.shape[-1]].set(chunk[:, : model.action_horizon])
-    loss = models.compute_loss(
+    flow = models.compute_loss(
         model, params, tokens, mask, None, text_tokens, text_mask, actions, key
-    )
-    return loss.mean()
+    ).mean()
+    if head is None:
+        return flow, jnp.zeros((), jnp.float32)
+    if targets is None:
+        raise ValueError("loss_terms: an auxiliary head needs its targets")
+    aux = jnp.mean(jnp.square(aux_predict(head, tokens, mask) - targets))
+    return flow, aux
+
+
+def loss_fn(model, params, rgb: tuple, chunk, text_tokens, text_mask, key) -> jax.Array:
+    """Mean flow-matching loss of a batch (`loss_terms` without an auxiliary head)."""
+    return loss_terms(model, params, None, rgb, chunk, text_tokens, text_mask, key)[0]
 
 
 def augment(rgb: jax.Array, key: jax.Array, shift: int) -> jax.Array:
@@ -470,7 +558,9 @@ def augment(rgb: jax.Array, key: jax.Array, shift: int) -> jax.Array:
     return jax.vmap(crop)(padded, offsets)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "optimizer", "batch", "ema_decay", "shift"))
+@functools.partial(
+    jax.jit, static_argnames=("model", "optimizer", "batch", "ema_decay", "shift", "aux_weight")
+)
 def train_step(
     model,
     optimizer,
@@ -482,22 +572,26 @@ def train_step(
     batch: int,
     ema_decay: float = 0.999,
     shift: int = 0,
+    aux_weight: float = 1.0,
 ) -> tuple[TrainState, jax.Array]:
     """One AdamW update on ``batch`` samples drawn uniformly from ``data`` (on device).
 
     Args:
       model: the `ModelConfig` (static).
       optimizer: the optax transformation (static, hashable).
-      state: the `TrainState`.
+      state: the `TrainState`; with a ``head``, the objective adds ``aux_weight`` times the
+        auxiliary loss on the samples' `scene_targets` (same augmented images).
       data: the aggregated `Dataset` (on device); rows are drawn from its filled part.
       text: ``(tokens [T, L], mask [T, L])`` per task id.
       key: PRNG key of this step (sampling, augmentation, flow-matching noise and time).
       batch: samples per update.
       ema_decay: EMA decay of the evaluated params (warmed up as ``min(decay, (1+t)/(10+t))``).
       shift: random-translation augmentation in pixels (0: none).
+      aux_weight: weight of the auxiliary loss (used only with a head).
 
     Returns:
-      ``(state, loss)``.
+      ``(state, loss)``: ``loss`` is the flow-matching loss (the auxiliary one is
+      ``state.aux_loss``), so loss curves compare across runs with and without a head.
     """
     pick, aug_key, loss_key = jax.random.split(key, 3)
     samples = data.samples
@@ -508,12 +602,25 @@ def train_step(
     )
     task = samples.task[index]
     chunk = samples.chunk[index]
-    loss, grads = jax.value_and_grad(
-        lambda p: loss_fn(model, p, rgb, chunk, text[0][task], text[1][task], loss_key)
-    )(state.params)
-    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
+    targets = samples.aux[index]
+
+    def objective(trained):
+        params, head = trained
+        flow, aux = loss_terms(
+            model, params, head, rgb, chunk, text[0][task], text[1][task], loss_key, targets
+        )
+        return flow + aux_weight * aux, (flow, aux)
+
+    (_, (loss, aux)), grads = jax.value_and_grad(objective, has_aux=True)(
+        (state.params, state.head)
+    )
+    trained = (state.params, state.head)
+    updates, opt_state = optimizer.update(grads, state.opt_state, trained)
+    params, head = optax.apply_updates(trained, updates)
     step = state.step.astype(jnp.float32)
     decay = jnp.minimum(ema_decay, (1.0 + step) / (10.0 + step))
     ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema, params)
-    return TrainState(params=params, ema=ema, opt_state=opt_state, step=state.step + 1), loss
+    new = TrainState(
+        params=params, ema=ema, opt_state=opt_state, step=state.step + 1, head=head, aux_loss=aux
+    )
+    return new, loss
