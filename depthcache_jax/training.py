@@ -300,9 +300,7 @@ def make_collector(bank: TaskBank, model, *, execute: int, num_calls: int):
                 episode=episode,
                 error=stage_error(template.scene, env),
             )
-            sample = Samples(
-                rgb=tuple(obs.rgb), chunk=label, task=task_id, aux=targets
-            )
+            sample = Samples(rgb=tuple(obs.rgb), chunk=label, task=task_id, aux=targets)
             nxt_env = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh(episode + 1), env)
             carry = (nxt_env, jnp.where(done, episode + 1, episode), jnp.where(done, 0, call))
             return carry, (sample, stats)
@@ -558,9 +556,7 @@ def augment(rgb: jax.Array, key: jax.Array, shift: int) -> jax.Array:
     return jax.vmap(crop)(padded, offsets)
 
 
-@functools.partial(
-    jax.jit, static_argnames=("model", "optimizer", "batch", "ema_decay", "shift", "aux_weight")
-)
+@functools.partial(jax.jit, static_argnames=("model", "optimizer", "batch", "ema_decay", "shift"))
 def train_step(
     model,
     optimizer,
@@ -587,7 +583,8 @@ def train_step(
       batch: samples per update.
       ema_decay: EMA decay of the evaluated params (warmed up as ``min(decay, (1+t)/(10+t))``).
       shift: random-translation augmentation in pixels (0: none).
-      aux_weight: weight of the auxiliary loss (used only with a head).
+      aux_weight: weight of the auxiliary loss (traced: changing it does not recompile; used
+        only with a head).
 
     Returns:
       ``(state, loss)``: ``loss`` is the flow-matching loss (the auxiliary one is

@@ -163,6 +163,13 @@ def spread_tasks(envs: int, weights: list[float]) -> np.ndarray:
     return ids.astype(np.int32)
 
 
+def flush(window: list, curve: list) -> None:
+    """Append the mean of the device scalars in ``window`` to ``curve`` and empty the window
+    (one host transfer per window, not per step)."""
+    curve.append(float(np.mean(jax.device_get(window))))
+    window.clear()
+
+
 def merge_outcomes(a: dict, b: dict) -> dict:
     """Two `training.summarize` results over disjoint episodes, added up."""
     out = {}
@@ -234,6 +241,12 @@ def main(argv=None) -> dict:
         choices=("sincos", "normal"),
         help="start of SigLIP's learned pos_embedding when training from scratch",
     )
+    parser.add_argument(
+        "--aux-weight",
+        type=float,
+        default=0.0,
+        help="weight of the auxiliary hand/cube-position loss on the image tokens (0: no head)",
+    )
     parser.add_argument("--small", action="store_true", help="CPU smoke run: tiny sizes")
     args = parser.parse_args(argv)
     names = tuple(n.strip() for n in args.tasks.split(",") if n.strip())
@@ -267,7 +280,8 @@ def main(argv=None) -> dict:
     params = training.init_policy_params(model, jax.random.key(args.seed), args.posemb_init)
     if args.init:
         params = load_initial(args.init, saved_model)
-    state = training.init_train_state(params, optimizer)
+    head = training.init_aux_head(model, jax.random.key(args.seed + 1)) if args.aux_weight else None
+    state = training.init_train_state(params, optimizer, head=head)
     root_key = jax.random.key(args.seed)
     task_ids = jnp.asarray(spread_tasks(args.envs, weights))
 
@@ -290,10 +304,12 @@ def main(argv=None) -> dict:
         "seed": args.seed,
         "init": args.init,
         "posemb_init": None if args.init else args.posemb_init,
+        "aux_weight": args.aux_weight,
         "rounds": [],
         "loss_curve_per_100_steps": [],
+        "aux_loss_curve_per_100_steps": [],
     }
-    data, losses, steps_done, stopped_early = None, [], 0, False
+    data, losses, aux_losses, steps_done, stopped_early = None, [], [], 0, False
 
     # Compiled ahead, so that the first round's collection time (the reserve every later round's
     # time share is computed from) is collection alone: run 3 counted the ~40 s compile six times
@@ -344,22 +360,32 @@ def main(argv=None) -> dict:
             [s for _, _, s in rounds[index:]],
             collect_s * (len(rounds) - index - 1 + args.eval_rounds),
         )
-        window, done_here = [], 0
+        window, aux_window, done_here = [], [], 0
         for _ in tqdm(range(steps), desc=f"train round {index}", unit="step", mininterval=5):
             key = jax.random.fold_in(jax.random.fold_in(root_key, 1 << 24), steps_done)
             state, loss = training.train_step(
-                model, optimizer, state, data, text, key, batch=args.batch, shift=args.shift
+                model,
+                optimizer,
+                state,
+                data,
+                text,
+                key,
+                batch=args.batch,
+                shift=args.shift,
+                aux_weight=args.aux_weight,
             )
             steps_done += 1
             done_here += 1
             window.append(loss)
+            aux_window.append(state.aux_loss)
             if len(window) == 100:
-                losses.append(float(np.mean(jax.device_get(window))))
-                window = []
+                flush(window, losses)
+                flush(aux_window, aux_losses)
             if time.perf_counter() - start > deadline:
                 break
         if window:
-            losses.append(float(np.mean(jax.device_get(window))))
+            flush(window, losses)
+            flush(aux_window, aux_losses)
         if done_here < steps:
             stopped_early = True
             print(f"round {index}: its time share ran out after {done_here} of {steps} steps")
@@ -386,6 +412,7 @@ def main(argv=None) -> dict:
         final_outcome=final,
         final_collect_s=round(eval_s, 1),
         loss_curve_per_100_steps=[round(x, 5) for x in losses],
+        aux_loss_curve_per_100_steps=[round(x, 5) for x in aux_losses] if head else [],
         wall_s=round(time.perf_counter() - start_all, 1),
     )
     info["dtype_trained"] = args.dtype
@@ -452,6 +479,7 @@ def render_markdown(info: dict) -> str:
         f"{info['envs']} envs × {info['calls_per_round']} calls per round, "
         f"execute {info['execute']} of {info['horizon']}",
         f"- batch {info['batch']}, lr {info['lr']}, shift augmentation {info['shift']} px, "
+        f"auxiliary position loss weight {info.get('aux_weight', 0.0)}, "
         f"{info['steps']} updates, wall {info['wall_s']} s"
         + (" (rounds cut to their share of the time budget)" if info["stopped_early"] else ""),
         "",
@@ -485,6 +513,12 @@ def render_markdown(info: dict) -> str:
                 f"{o['success_rate']:.3f} | {phases} |"
             )
     lines += ["", f"Loss per 100 steps: {info['loss_curve_per_100_steps']}", ""]
+    if info.get("aux_loss_curve_per_100_steps"):
+        lines += [
+            f"Auxiliary position loss (weight {info['aux_weight']}) per 100 steps: "
+            f"{info['aux_loss_curve_per_100_steps']}",
+            "",
+        ]
     return "\n".join(lines)
 
 

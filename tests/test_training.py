@@ -66,14 +66,20 @@ def test_task_bank_text_is_each_instruction(bank, model):
 def test_expert_round_labels_are_the_expert_chunk_of_the_recorded_state(bank, collected, model):
     """The first call of every env records the reset's observation and the expert's chunk there."""
     _, ids, keys, (samples, _), _ = collected
+    scene = bank.template.scene
     first = jax.jit(
-        lambda i, k: (lambda env: (bank.template.observe(env).rgb, expert_chunk(env, k, 10)))(
-            training.reset_task(bank, i, jax.random.fold_in(k, 0))
-        )
+        lambda i, k: (
+            lambda env: (
+                bank.template.observe(env).rgb,
+                expert_chunk(env, k, 10),
+                training.scene_targets(scene, env),
+            )
+        )(training.reset_task(bank, i, jax.random.fold_in(k, 0)))
     )
     for env in range(len(ids)):
-        rgb, label = first(ids[env], keys[env])
+        rgb, label, targets = first(ids[env], keys[env])
         np.testing.assert_allclose(samples.chunk[0, env], label, atol=1e-6)
+        np.testing.assert_array_equal(samples.aux[0, env], targets)
         for camera in range(2):
             np.testing.assert_array_equal(samples.rgb[camera][0, env], rgb[camera])
     np.testing.assert_array_equal(samples.task, np.broadcast_to(ids, (CALLS, len(ids))))
@@ -166,6 +172,65 @@ def test_train_step_lowers_the_loss_on_a_fixed_dataset(collected, model, params,
     # The EMA moved towards the params but is not them.
     leaf = lambda tree: np.asarray(jax.tree.leaves(tree)[0])
     assert not np.array_equal(leaf(state.ema), leaf(state.params))
+
+
+def test_scene_targets_are_the_hand_and_each_cube_from_the_hand(bank):
+    task = bank.template
+    env = jax.jit(training.reset_task, static_argnums=0)(bank, jnp.int32(0), jax.random.key(5))
+    targets = np.asarray(training.scene_targets(task.scene, env))
+    ee = np.asarray(env.data.qpos[0:3])
+    cubes = np.asarray(sim.tasks.cube_positions(task.scene, env.data))
+    assert targets.shape == (1 + len(sim.CUBE_COLORS), 3) and targets.dtype == np.float32
+    np.testing.assert_allclose(targets[0] * training.AUX_SCALE, ee - sim.tasks.HOME_EE, atol=1e-6)
+    np.testing.assert_allclose(targets[1:] * training.AUX_SCALE, cubes - ee, atol=1e-6)
+
+
+def test_aux_head_trains_alongside_the_flow_loss(collected, model, params, bank):
+    """With a head, the auxiliary loss falls on a fixed batch and its gradient reaches SigLIP; the
+    returned loss stays the flow-matching one; no head gives exactly the head-free update."""
+    _, _, _, (samples, _), _ = collected
+    flat = training.flatten(samples)
+    data = training.append(training.empty_dataset(flat, flat.chunk.shape[0]), flat)
+    optimizer = training.make_optimizer(3e-3, 40)
+    table = bank.arrays()
+    text = (table["text_tokens"], table["text_mask"])
+    key = jax.random.key(0)
+    head = training.init_aux_head(model, jax.random.key(1))
+    state = training.init_train_state(params, optimizer, head=head)
+    aux = []
+    for _ in range(25):
+        state, loss = training.train_step(
+            model, optimizer, state, data, text, key, batch=4, shift=1, aux_weight=1.0
+        )
+        aux.append(float(state.aux_loss))
+    assert aux[-1] < 0.5 * aux[0]
+    before = training.train_step._cache_size()
+    state, _ = training.train_step(
+        model, optimizer, state, data, text, key, batch=4, shift=1, aux_weight=0.3
+    )
+    assert training.train_step._cache_size() == before  # the weight is data: no new compile
+    # Gradient of the auxiliary loss w.r.t. SigLIP, once the readout is no longer zero.
+    grad = jax.grad(
+        lambda p: training.loss_terms(
+            model, p, state.head, tuple(x[:4] for x in flat.rgb), flat.chunk[:4],
+            table["text_tokens"][flat.task[:4]], table["text_mask"][flat.task[:4]], key,
+            flat.aux[:4],
+        )[1]
+    )(state.params)  # fmt: skip
+    assert float(jnp.abs(grad["PaliGemma"]["img"]["embedding"]["kernel"]).max()) > 0
+    assert float(jnp.abs(jax.tree.leaves(grad["PaliGemma"]["llm"])[0]).max()) == 0
+    # Without a head the update is the head-free one, whatever aux_weight says.
+    plain = training.init_train_state(params, optimizer)
+    one, loss_one = training.train_step(model, optimizer, plain, data, text, key, batch=4, shift=1)
+    two, loss_two = training.train_step(
+        model, optimizer, plain, data, text, key, batch=4, shift=1, aux_weight=5.0
+    )
+    assert float(loss_one) == float(loss_two) and float(one.aux_loss) == 0.0
+    with pytest.raises(ValueError, match="needs its targets"):
+        training.loss_terms(
+            model, params, head, tuple(x[:1] for x in flat.rgb), flat.chunk[:1],
+            table["text_tokens"][flat.task[:1]], table["text_mask"][flat.task[:1]], key,
+        )  # fmt: skip
 
 
 def test_augment_shifts_within_bounds():
