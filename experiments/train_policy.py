@@ -63,21 +63,37 @@ from depthcache_jax import models, sim, training  # noqa: E402
 DEFAULT_ROUNDS = "1:0.3:1500,0.7:0.15:1200,0.4:0.1:1200,0.2:0.05:1200,0:0:1400"
 
 
-def load_initial(path: str, model) -> dict:
-    """float32 params of the checkpoint at ``path``: a checkpoint directory, or a ``.tar`` holding
-    one (as `main` writes under ``--archive``), unpacked into a temporary directory."""
+#: The auxiliary head's params, saved next to the policy's (`training.init_aux_head`).
+HEAD_FILE = "aux_head.npz"
+
+
+def checkpoint_dir(path: str) -> pathlib.Path:
+    """The checkpoint directory at ``path``, or the one inside a ``.tar`` (as `main` writes under
+    ``--archive``), unpacked into a temporary directory."""
     import tempfile
 
     path = pathlib.Path(path)
-    if path.suffix == ".tar":
-        target = pathlib.Path(tempfile.mkdtemp(prefix="policy_init_"))
-        with tarfile.open(path) as archive:
-            archive.extractall(target, filter="data")
-        dirs = [d for d in target.iterdir() if d.is_dir()]
-        if len(dirs) != 1:
-            raise SystemExit(f"--init: {path} should hold one checkpoint folder, found {dirs}")
-        path = dirs[0]
-    return models.load_openpi_params(path, model, dtype=jnp.float32)
+    if path.suffix != ".tar":
+        return path
+    target = pathlib.Path(tempfile.mkdtemp(prefix="policy_init_"))
+    with tarfile.open(path) as archive:
+        archive.extractall(target, filter="data")
+    dirs = [d for d in target.iterdir() if d.is_dir()]
+    if len(dirs) != 1:
+        raise SystemExit(f"--init: {path} should hold one checkpoint folder, found {dirs}")
+    return dirs[0]
+
+
+def load_initial(path: str, model) -> tuple[dict, dict | None]:
+    """``(params, head)`` of the checkpoint at ``path`` (directory or ``.tar``): float32 params,
+    and the auxiliary head saved with them (None if the run had none)."""
+    folder = checkpoint_dir(path)
+    params = models.load_openpi_params(folder, model, dtype=jnp.float32)
+    head = None
+    if (folder / HEAD_FILE).exists():
+        with np.load(folder / HEAD_FILE) as saved:
+            head = {k: jnp.asarray(saved[k]) for k in saved.files}
+    return params, head
 
 
 def round_deadline(time_left: float, steps_left: list[int], reserve: float) -> float:
@@ -278,9 +294,11 @@ def main(argv=None) -> dict:
     total_steps = sum(steps for _, _, steps in rounds)
     optimizer = training.make_optimizer(args.lr, total_steps)
     params = training.init_policy_params(model, jax.random.key(args.seed), args.posemb_init)
-    if args.init:
-        params = load_initial(args.init, saved_model)
     head = training.init_aux_head(model, jax.random.key(args.seed + 1)) if args.aux_weight else None
+    if args.init:
+        params, saved_head = load_initial(args.init, saved_model)
+        if head is not None and saved_head is not None:
+            head = saved_head  # the readout continues with the vision it was trained on
     state = training.init_train_state(params, optimizer, head=head)
     root_key = jax.random.key(args.seed)
     task_ids = jnp.asarray(spread_tasks(args.envs, weights))
@@ -418,6 +436,9 @@ def main(argv=None) -> dict:
     info["dtype_trained"] = args.dtype
     out = pathlib.Path(args.out or ROOT / "depthcache_jax" / "checkpoints" / saved_model.name)
     models.save_params(out, state.ema, overwrite=True)
+    (out / HEAD_FILE).unlink(missing_ok=True)
+    if state.head is not None:
+        np.savez(out / HEAD_FILE, **jax.device_get(state.head))
     (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
 
     def archive():  # before the held-out run too, so a command cut short still returns weights

@@ -316,7 +316,41 @@ def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_pa
     with tarfile.open(tmp_path / "run.tar", "w") as archive:
         archive.add(tmp_path / "policy_small", arcname="policy_small")
     for source in (tmp_path / "run.tar", tmp_path / "policy_small"):
-        restored = train_policy.load_initial(str(source), model)
+        restored, head = train_policy.load_initial(str(source), model)
+        assert head is None  # that run trained no auxiliary head
         for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(trained), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
             assert a.dtype == jnp.float32
+    # A run with an auxiliary head saves it next to the params, and --init brings it back.
+    head = training.init_aux_head(model, jax.random.key(2))
+    np.savez(tmp_path / "policy_small" / train_policy.HEAD_FILE, **head)
+    with tarfile.open(tmp_path / "run2.tar", "w") as archive:
+        archive.add(tmp_path / "policy_small", arcname="policy_small")
+    _, restored_head = train_policy.load_initial(str(tmp_path / "run2.tar"), model)
+    assert sorted(restored_head) == sorted(head)
+    for name in head:
+        np.testing.assert_array_equal(np.asarray(restored_head[name]), np.asarray(head[name]))
+
+
+def test_probe_fit_compares_variants_on_the_same_data(tmp_path):
+    """`experiments/probe_fit.py` at tiny sizes: one row per aux weight, held-out metrics finite,
+    the head's position error only where there is a head."""
+    probe = load_experiment("probe_fit")
+    result = probe.main(
+        ["--model", "tiny", "--train-envs", "2", "--heldout-envs", "2", "--calls", "3",
+         "--steps", "3", "--batch", "4", "--aux-weights", "0,1", "--eval-batch", "6",
+         "--out", str(tmp_path)]
+    )  # fmt: skip
+    assert result["train_samples"] == result["heldout_samples"] == 6
+    plain, aux = result["variants"]
+    assert (plain["aux_weight"], aux["aux_weight"]) == (0.0, 1.0)
+    assert "aux_cm" not in plain["heldout"] and np.isfinite(aux["heldout"]["aux_cm"])
+    for variant in (plain, aux):
+        assert len(variant["loss_per_100"]) == 1  # the last, partial window is kept
+        for split in ("heldout", "train"):
+            metrics = variant[split]
+            assert metrics["states"] == 6 and 0.0 <= metrics["grip_agree"] <= 1.0
+            assert np.isfinite(metrics["chunk_mse"])
+    assert len(aux["aux_loss_per_100"]) == 1 and plain["aux_loss_per_100"] == []
+    text = (tmp_path / "probe_fit_cpu.md").read_text()
+    assert "| 0.0 |" in text and "| 1.0 |" in text
