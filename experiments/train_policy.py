@@ -12,6 +12,13 @@ Every round's episodes are summarised per task (success and where failures stopp
 ``beta = 0`` are on-policy evaluations of the policy trained so far. After the schedule, one more
 ``beta = 0`` round on fresh seeds measures the final (EMA) policy.
 
+``--aux-weight w`` (> 0) adds ``w`` times an auxiliary loss: a small training-only head
+(`training.init_aux_head`) regresses the hand's position and each cube's offset from the hand
+(`training.scene_targets`, recorded with every sample) from the image tokens, so SigLIP, trained
+from scratch, gets a dense signal of where things are. The head is saved next to the policy as
+``aux_head.npz`` (not part of the openpi checkpoint; `--init` continues it);
+`experiments/probe_fit.py` compares weights on the CPU.
+
 Training seeds are drawn from ``jax.random.key(--seed)`` folded with the round index (default
 seed 1_000_003); `experiments/eval_success.py` draws from ``split(key(0))``, so evaluation seeds are
 never training seeds.
