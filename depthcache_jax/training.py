@@ -517,21 +517,27 @@ def aux_predict(head: dict, tokens: jax.Array, mask: jax.Array) -> jax.Array:
 
 
 def loss_terms(
-    model, params, head, rgb: tuple, chunk, text_tokens, text_mask, key, targets=None
-) -> tuple[jax.Array, jax.Array]:
+    model, params, head, rgb: tuple, chunk, text_tokens, text_mask, key, targets=None,
+    pad_weight=1.0,
+) -> tuple[jax.Array, jax.Array]:  # fmt: skip
     """``(flow, aux)``: the mean flow-matching loss of a batch and, with a ``head`` and its
     ``targets`` ``[B, objects, 3]``, the mean squared error of `aux_predict` (else 0).
 
     ``rgb`` per camera ``[B, H, W, 3]`` uint8, ``chunk`` ``[B, H_a, 7]`` expert actions
-    (zero-padded to the model's action dim), text ``[B, L]``.
+    (zero-padded to the model's action dim), text ``[B, L]``. ``pad_weight`` weighs the padded
+    action dims (``7..A-1``) against the sim's 7 in the mean over dims (1: openpi's plain mean;
+    traced). Their target is the noise itself, learned from nothing the policy needs.
     """
     images = {CAMERA_MAP[c]: image for c, image in zip(sim.CAMERAS, rgb, strict=True)}
     tokens, mask = models.concat_cameras(models.encode_images(model, params, images))
     actions = jnp.zeros((chunk.shape[0], model.action_horizon, model.action_dim), jnp.float32)
     actions = actions.at[:, :, : chunk.shape[-1]].set(chunk[:, : model.action_horizon])
+    real = jnp.arange(model.action_dim) < chunk.shape[-1]
+    dim_weight = jnp.where(real, 1.0, jnp.asarray(pad_weight, jnp.float32))
     flow = models.compute_loss(
-        model, params, tokens, mask, None, text_tokens, text_mask, actions, key
-    ).mean()
+        model, params, tokens, mask, None, text_tokens, text_mask, actions, key,
+        dim_weight=dim_weight,
+    ).mean()  # fmt: skip
     if head is None:
         return flow, jnp.zeros((), jnp.float32)
     if targets is None:
@@ -569,6 +575,7 @@ def train_step(
     ema_decay: float = 0.999,
     shift: int = 0,
     aux_weight: float = 1.0,
+    pad_weight: float = 1.0,
 ) -> tuple[TrainState, jax.Array]:
     """One AdamW update on ``batch`` samples drawn uniformly from ``data`` (on device).
 
@@ -585,10 +592,13 @@ def train_step(
       shift: random-translation augmentation in pixels (0: none).
       aux_weight: weight of the auxiliary loss (traced: changing it does not recompile; used
         only with a head).
+      pad_weight: weight of the padded action dims in the flow-matching loss (`loss_terms`;
+        traced).
 
     Returns:
       ``(state, loss)``: ``loss`` is the flow-matching loss (the auxiliary one is
-      ``state.aux_loss``), so loss curves compare across runs with and without a head.
+      ``state.aux_loss``), so loss curves compare across runs with and without a head (with
+      ``pad_weight != 1`` it is the weighted one that is minimised).
     """
     pick, aug_key, loss_key = jax.random.split(key, 3)
     samples = data.samples
@@ -604,8 +614,9 @@ def train_step(
     def objective(trained):
         params, head = trained
         flow, aux = loss_terms(
-            model, params, head, rgb, chunk, text[0][task], text[1][task], loss_key, targets
-        )
+            model, params, head, rgb, chunk, text[0][task], text[1][task], loss_key, targets,
+            pad_weight,
+        )  # fmt: skip
         return flow + aux_weight * aux, (flow, aux)
 
     (_, (loss, aux)), grads = jax.value_and_grad(objective, has_aux=True)(

@@ -4,7 +4,9 @@ A closed-loop success rate needs thousands of updates on a GPU; this asks a chea
 first: after a few hundred updates on one fixed set of expert samples, how well do the sampled
 chunks agree with the expert's on *held-out* states of the same task? Every variant starts from
 the same parameters, sees the same batches, noise and flow-matching times, and differs only in
-the auxiliary-loss weight (``--aux-weights``; 0 is the plain flow-matching policy).
+the auxiliary-loss weight (``--aux-weights``; 0 is the plain flow-matching policy) and the
+weight of the zero-padded action dims 7..31 in the flow loss (``--pad-weights``; 1 is openpi's
+plain mean).
 
 Measured on the held-out states, from the EMA parameters (what `train_policy` saves):
   * ``approach_cos``: cosine between the policy's and the expert's xy motion (mean of the first
@@ -125,12 +127,22 @@ def main(argv=None) -> dict:
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--lr", type=float, default=4e-4)
     parser.add_argument("--shift", type=int, default=3)
-    parser.add_argument("--aux-weights", default="0,0.3")
+    parser.add_argument("--aux-weights", default="0,0.3", help="per variant (or one for all)")
+    parser.add_argument(
+        "--pad-weights", default="1", help="padded action dims' loss weight, per variant (or one)"
+    )
     parser.add_argument("--eval-batch", type=int, default=32, help="states per sampling call")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
-    weights = [float(w) for w in args.aux_weights.split(",")]
+    aux_weights = [float(w) for w in args.aux_weights.split(",")]
+    pad_weights = [float(w) for w in args.pad_weights.split(",")]
+    count = max(len(aux_weights), len(pad_weights))
+    if {len(aux_weights), len(pad_weights)} - {1, count}:
+        raise SystemExit("--aux-weights and --pad-weights: one value, or one per variant")
+    variants_spec = [
+        (aux_weights[i % len(aux_weights)], pad_weights[i % len(pad_weights)]) for i in range(count)
+    ]
 
     model = models.get_config(args.model)
     if args.model == "tiny":
@@ -155,16 +167,17 @@ def main(argv=None) -> dict:
     optimizer = training.make_optimizer(args.lr, args.steps)
 
     variants = []
-    for weight in weights:
+    for weight, pad in variants_spec:
         head = training.init_aux_head(model, jax.random.fold_in(key, 3)) if weight else None
         state = training.init_train_state(init, optimizer, head=head)
         curve, aux_curve, window, aux_window = [], [], [], []
         start = time.perf_counter()
-        for step in tqdm(range(args.steps), desc=f"aux weight {weight}", mininterval=10):
+        name = f"aux {weight}, pad {pad}"
+        for step in tqdm(range(args.steps), desc=name, mininterval=10):
             step_key = jax.random.fold_in(jax.random.fold_in(key, 4), step)
             state, loss = training.train_step(
                 model, optimizer, state, data, text, step_key,
-                batch=args.batch, shift=args.shift, aux_weight=weight,
+                batch=args.batch, shift=args.shift, aux_weight=weight, pad_weight=pad,
             )  # fmt: skip
             window.append(loss)
             aux_window.append(state.aux_loss)
@@ -179,6 +192,7 @@ def main(argv=None) -> dict:
         variants.append(
             {
                 "aux_weight": weight,
+                "pad_weight": pad,
                 "train_s": round(train_s, 1),
                 "loss_per_100": curve,
                 "aux_loss_per_100": aux_curve if head is not None else [],
@@ -186,7 +200,7 @@ def main(argv=None) -> dict:
                 "train": train_metrics,
             }
         )
-        print(f"aux weight {weight}: {variants[-1]}", flush=True)
+        print(f"{name}: {variants[-1]}", flush=True)
 
     result = {
         **provenance(),
@@ -211,14 +225,14 @@ def main(argv=None) -> dict:
         f"{args.steps} updates of batch {args.batch}, lr {args.lr}, shift {args.shift} px; "
         "every variant from the same start, batches, noise and times.",
         "",
-        "| aux weight | flow loss per 100 | approach cos (held-out / train) | grip agree "
+        "| aux weight | pad weight | flow loss per 100 | approach cos (held-out / train) | grip agree "
         "(held-out / train) | chunk MSE (held-out / train) | aux error, held-out (cm) | train s |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for v in variants:
         h, t = v["heldout"], v["train"]
         lines.append(
-            f"| {v['aux_weight']} | {v['loss_per_100']} | {h['approach_cos']:.3f} / "
+            f"| {v['aux_weight']} | {v['pad_weight']} | {v['loss_per_100']} | {h['approach_cos']:.3f} / "
             f"{t['approach_cos']:.3f} | {h['grip_agree']:.3f} / {t['grip_agree']:.3f} | "
             f"{h['chunk_mse']:.4f} / {t['chunk_mse']:.4f} | {h.get('aux_cm', float('nan')):.1f} | "
             f"{v['train_s']} |"

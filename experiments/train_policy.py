@@ -270,6 +270,12 @@ def main(argv=None) -> dict:
         default=0.0,
         help="weight of the auxiliary hand/cube-position loss on the image tokens (0: no head)",
     )
+    parser.add_argument(
+        "--pad-weight",
+        type=float,
+        default=1.0,
+        help="weight of the zero-padded action dims 7..31 in the flow loss (1: openpi's mean)",
+    )
     parser.add_argument("--small", action="store_true", help="CPU smoke run: tiny sizes")
     args = parser.parse_args(argv)
     names = tuple(n.strip() for n in args.tasks.split(",") if n.strip())
@@ -330,6 +336,7 @@ def main(argv=None) -> dict:
         "init": args.init,
         "posemb_init": None if args.init else args.posemb_init,
         "aux_weight": args.aux_weight,
+        "pad_weight": args.pad_weight,
         "rounds": [],
         "loss_curve_per_100_steps": [],
         "aux_loss_curve_per_100_steps": [],
@@ -398,6 +405,7 @@ def main(argv=None) -> dict:
                 batch=args.batch,
                 shift=args.shift,
                 aux_weight=args.aux_weight,
+                pad_weight=args.pad_weight,
             )
             steps_done += 1
             done_here += 1
@@ -508,6 +516,7 @@ def render_markdown(info: dict) -> str:
         f"execute {info['execute']} of {info['horizon']}",
         f"- batch {info['batch']}, lr {info['lr']}, shift augmentation {info['shift']} px, "
         f"auxiliary position loss weight {info.get('aux_weight', 0.0)}, "
+        f"padded-dims weight {info.get('pad_weight', 1.0)}, "
         f"{info['steps']} updates, wall {info['wall_s']} s"
         + (" (rounds cut to their share of the time budget)" if info["stopped_early"] else ""),
         "",

@@ -338,12 +338,14 @@ def test_probe_fit_compares_variants_on_the_same_data(tmp_path):
     probe = load_experiment("probe_fit")
     result = probe.main(
         ["--model", "tiny", "--train-envs", "2", "--heldout-envs", "2", "--calls", "3",
-         "--steps", "3", "--batch", "4", "--aux-weights", "0,1", "--eval-batch", "6",
+         "--steps", "3", "--batch", "4", "--aux-weights", "0,1", "--pad-weights", "0.5",
+         "--eval-batch", "6",
          "--out", str(tmp_path)]
     )  # fmt: skip
     assert result["train_samples"] == result["heldout_samples"] == 6
     plain, aux = result["variants"]
     assert (plain["aux_weight"], aux["aux_weight"]) == (0.0, 1.0)
+    assert plain["pad_weight"] == aux["pad_weight"] == 0.5  # one value serves every variant
     assert "aux_cm" not in plain["heldout"] and np.isfinite(aux["heldout"]["aux_cm"])
     for variant in (plain, aux):
         assert len(variant["loss_per_100"]) == 1  # the last, partial window is kept
@@ -353,4 +355,36 @@ def test_probe_fit_compares_variants_on_the_same_data(tmp_path):
             assert np.isfinite(metrics["chunk_mse"])
     assert len(aux["aux_loss_per_100"]) == 1 and plain["aux_loss_per_100"] == []
     text = (tmp_path / "probe_fit_cpu.md").read_text()
-    assert "| 0.0 |" in text and "| 1.0 |" in text
+    assert "| 0.0 | 0.5 |" in text and "| 1.0 | 0.5 |" in text
+
+
+def test_pad_weight_weighs_the_padded_action_dims(collected, model, params, bank):
+    """``pad_weight`` 1 is openpi's plain mean over the 32 dims; 0 keeps the sim's 7 only; any
+    other weight mixes the two means in proportion (same noise and times, by the same key)."""
+    _, _, _, (samples, _), _ = collected
+    flat = training.flatten(samples)
+    rgb = tuple(x[:3] for x in flat.rgb)
+    table = bank.arrays()
+    text = (table["text_tokens"][flat.task[:3]], table["text_mask"][flat.task[:3]])
+    key = jax.random.key(4)
+    loss = lambda w: float(
+        training.loss_terms(model, params, None, rgb, flat.chunk[:3], *text, key, pad_weight=w)[0]
+    )
+    plain, real_only, half = loss(1.0), loss(0.0), loss(0.5)
+    images = {training.CAMERA_MAP[c]: x for c, x in zip(sim.CAMERAS, rgb, strict=True)}
+    tokens, mask = models.concat_cameras(models.encode_images(model, params, images))
+    actions = (
+        jnp.zeros((3, model.action_horizon, model.action_dim)).at[:, :, :7].set(flat.chunk[:3])
+    )
+    openpi = models.compute_loss(model, params, tokens, mask, None, *text, actions, key).mean()
+    np.testing.assert_allclose(plain, float(openpi), rtol=1e-5)
+    real, pad = 7, model.action_dim - 7
+    padded_mean = (model.action_dim * plain - real * real_only) / pad
+    np.testing.assert_allclose(
+        half, (real * real_only + 0.5 * pad * padded_mean) / (real + 0.5 * pad), rtol=1e-4
+    )
+    assert real_only != plain
+    with pytest.raises(ValueError, match=r"dim_weight: expected shape \(32,\)"):
+        models.compute_loss(
+            model, params, tokens, mask, None, *text, actions, key, dim_weight=jnp.ones(7)
+        )

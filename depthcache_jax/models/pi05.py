@@ -696,13 +696,16 @@ def compute_loss(
     image_sizes: jax.Array | None = None,
     noise: jax.Array | None = None,
     time: jax.Array | None = None,
+    dim_weight: jax.Array | None = None,
 ) -> jax.Array:
     """Flow-matching loss per action step ``[B, H]`` (openpi's ``compute_loss``).
 
     ``t ~ Beta(1.5, 1)·0.999 + 0.001``, ``x_t = t·noise + (1 − t)·actions``, target
     ``u_t = noise − actions``; the loss is ``mean_A (v_t − u_t)²``. ``actions`` ``[B, H, A]`` are
     normalised and padded to ``config.action_dim``. ``noise`` ``[B, H, A]`` and ``time`` ``[B]``
-    may be given (then ``key`` is not used for them).
+    may be given (then ``key`` is not used for them). ``dim_weight`` ``[A]`` (not in openpi; None
+    is its plain mean) makes the mean over action dims a weighted one, ``Σ w_a e_a / Σ w_a``,
+    e.g. to weigh down the zero padding of a robot with fewer than ``A`` action dims.
     """
     noise_key, time_key = jax.random.split(key)
     batch = actions.shape[0]
@@ -715,4 +718,12 @@ def compute_loss(
         config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask, x_t,
         time, image_sizes=image_sizes,
     )  # fmt: skip
-    return jnp.mean(jnp.square(v_t - (noise - actions)), axis=-1)
+    error = jnp.square(v_t - (noise - actions))
+    if dim_weight is None:
+        return jnp.mean(error, axis=-1)
+    if dim_weight.shape != (actions.shape[-1],):
+        raise ValueError(
+            f"dim_weight: expected shape ({actions.shape[-1]},), got {tuple(dim_weight.shape)}"
+        )
+    weight = dim_weight.astype(jnp.float32)
+    return jnp.sum(error * weight, axis=-1) / jnp.sum(weight)
