@@ -17,7 +17,9 @@ Every round's episodes are summarised per task (success and where failures stopp
 (`training.scene_targets`, recorded with every sample) from the image tokens, so SigLIP, trained
 from scratch, gets a dense signal of where things are. The head is saved next to the policy as
 ``aux_head.npz`` (not part of the openpi checkpoint; `--init` continues it);
-`experiments/probe_fit.py` compares weights on the CPU.
+`experiments/probe_fit.py` compares weights on the CPU (0.3 hurt the first 300 updates:
+`experiments/results/probe_fit_aux_cpu.md`). ``--pad-weight`` weighs the zero-padded action dims
+7..31 in the flow loss (1: openpi's plain mean; 0.1 made no difference on the CPU probe).
 
 Training seeds are drawn from ``jax.random.key(--seed)`` folded with the round index (default
 seed 1_000_003); `experiments/eval_success.py` draws from ``split(key(0))``, so evaluation seeds are
