@@ -31,7 +31,8 @@ Example (CPU, tiny sizes)::
 
 The optional auxiliary head (`init_aux_head`) regresses the hand's and the cubes' positions
 (`scene_targets`, recorded with every sample) from the image tokens; it trains alongside the
-flow-matching loss and is not part of the policy or its checkpoint.
+flow-matching loss and is not part of the policy or its openpi checkpoint. ``pad_weight``
+weighs the zero-padded action dims in the flow loss (`loss_terms`).
 """
 
 from __future__ import annotations
@@ -407,7 +408,8 @@ class TrainState:
       opt_state: the optax state (of ``(params, head)``).
       step: int32 updates done.
       head: the auxiliary head's params (`init_aux_head`), or None (no auxiliary loss). Training
-        only: it is not part of the policy, nor of its checkpoint.
+        only: not part of the policy nor of its openpi checkpoint (``train_policy.py`` saves it
+        beside it, to continue a run).
       aux_loss: float32 auxiliary loss of the last update (0 without a head).
     """
 
