@@ -621,10 +621,8 @@ def train_step(
         )  # fmt: skip
         return flow + aux_weight * aux, (flow, aux)
 
-    (_, (loss, aux)), grads = jax.value_and_grad(objective, has_aux=True)(
-        (state.params, state.head)
-    )
     trained = (state.params, state.head)
+    (_, (loss, aux)), grads = jax.value_and_grad(objective, has_aux=True)(trained)
     updates, opt_state = optimizer.update(grads, state.opt_state, trained)
     params, head = optax.apply_updates(trained, updates)
     step = state.step.astype(jnp.float32)

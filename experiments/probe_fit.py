@@ -21,7 +21,7 @@ Data: ``--train-envs + --heldout-envs`` environments of ``--task`` run the exper
 drift on 30 % of the calls, as training round 0 does) for ``--calls`` calls each; the first
 ``--train-envs`` environments are the training set, the others (other seeds) the held-out set.
 
-Run (CPU, about 10 minutes per variant on 2 cores)::
+Run (CPU, about 20 minutes per variant on 2 shared cores)::
 
     python experiments/probe_fit.py --steps 300 --aux-weights 0,0.3
 
@@ -49,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 
 from common import device_tag, provenance, write_results  # noqa: E402
 
-from depthcache_jax import models, training  # noqa: E402
+from depthcache_jax import models, sim, training  # noqa: E402
 
 
 def collect(bank, model, params, envs: int, calls: int, execute: int, key) -> training.Samples:
@@ -70,7 +70,7 @@ def make_agreement(model, text, execute: int, chunk_batch: int = 32):
 
     @jax.jit
     def positions(params, head, rgb):
-        images = {training.CAMERA_MAP[c]: x for c, x in zip(("third_person", "wrist"), rgb)}
+        images = {training.CAMERA_MAP[c]: x for c, x in zip(sim.CAMERAS, rgb, strict=True)}
         tokens, mask = models.concat_cameras(models.encode_images(model, params, images))
         return training.aux_predict(head, tokens, mask)
 

@@ -447,7 +447,7 @@ def main(argv=None) -> dict:
         final_outcome=final,
         final_collect_s=round(eval_s, 1),
         loss_curve_per_100_steps=[round(x, 5) for x in losses],
-        aux_loss_curve_per_100_steps=[round(x, 5) for x in aux_losses] if head else [],
+        aux_loss_curve_per_100_steps=[round(x, 5) for x in aux_losses] if head is not None else [],
         wall_s=round(time.perf_counter() - start_all, 1),
     )
     info["dtype_trained"] = args.dtype
