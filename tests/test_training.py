@@ -32,6 +32,13 @@ def params(model):
 
 
 @pytest.fixture(scope="module")
+def optimizer():
+    """One optimiser for the module: `train_step` takes it as a static argument, so the tests that
+    train the same shapes share one compile."""
+    return training.make_optimizer(3e-3, 40)
+
+
+@pytest.fixture(scope="module")
 def collected(bank, model, params):
     """One compile of the collector; an expert round (beta 1, no noise) and a policy round."""
     collector = training.make_collector(bank, model, execute=5, num_calls=CALLS)
@@ -150,11 +157,10 @@ def test_dataset_append_keeps_rows_and_refuses_overflow(collected):
         training.append(training.empty_dataset(flat, rows - 1), flat)
 
 
-def test_train_step_lowers_the_loss_on_a_fixed_dataset(collected, model, params, bank):
+def test_train_step_lowers_the_loss_on_a_fixed_dataset(collected, model, params, bank, optimizer):
     _, _, _, (samples, _), _ = collected
     flat = training.flatten(samples)
     data = training.append(training.empty_dataset(flat, flat.chunk.shape[0]), flat)
-    optimizer = training.make_optimizer(3e-3, 40)
     state = training.init_train_state(params, optimizer)
     table = bank.arrays()
     text = (table["text_tokens"], table["text_mask"])
@@ -185,13 +191,12 @@ def test_scene_targets_are_the_hand_and_each_cube_from_the_hand(bank):
     np.testing.assert_allclose(targets[1:] * training.AUX_SCALE, cubes - ee, atol=1e-6)
 
 
-def test_aux_head_trains_alongside_the_flow_loss(collected, model, params, bank):
+def test_aux_head_trains_alongside_the_flow_loss(collected, model, params, bank, optimizer):
     """With a head, the auxiliary loss falls on a fixed batch and its gradient reaches SigLIP; the
     returned loss stays the flow-matching one; no head gives exactly the head-free update."""
     _, _, _, (samples, _), _ = collected
     flat = training.flatten(samples)
     data = training.append(training.empty_dataset(flat, flat.chunk.shape[0]), flat)
-    optimizer = training.make_optimizer(3e-3, 40)
     table = bank.arrays()
     text = (table["text_tokens"], table["text_mask"])
     key = jax.random.key(0)
