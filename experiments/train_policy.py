@@ -41,7 +41,9 @@ CPU smoke run (tiny model, seconds; the policy is not meant to succeed)::
 
 Writes ``<out>/params`` (orbax, openpi layout: `load_openpi_params` restores it), ``<out>/policy.json``
 (config, tasks, loop settings, data, loss curve, per-round outcomes, command, commit, device,
-date) and ``experiments/results/train_policy.{md,json}``.
+date) and ``experiments/results/train_policy.{md,json}``. The checkpoint (and ``--archive``) is
+rewritten after every round, so a command stopped at its time limit still returns the last
+round's weights; ``policy.json``'s ``complete`` says whether the run reached its end.
 """
 
 from __future__ import annotations
@@ -343,7 +345,30 @@ def main(argv=None) -> dict:
         "loss_curve_per_100_steps": [],
         "aux_loss_curve_per_100_steps": [],
     }
+    info["dtype_trained"] = args.dtype
     data, losses, aux_losses, steps_done, stopped_early = None, [], [], 0, False
+    out = pathlib.Path(args.out or ROOT / "depthcache_jax" / "checkpoints" / saved_model.name)
+
+    def archive():
+        if args.archive:
+            with tarfile.open(args.archive, "w") as tar:
+                tar.add(out, arcname=out.name)
+
+    def save(state, info, losses, aux_losses):
+        """The EMA weights (+ head) and ``policy.json`` into ``out``, then the archive."""
+        info.update(
+            loss_curve_per_100_steps=[round(x, 5) for x in losses],
+            aux_loss_curve_per_100_steps=[round(x, 5) for x in aux_losses]
+            if state.head is not None
+            else [],
+            wall_s=round(time.perf_counter() - start_all, 1),
+        )
+        models.save_params(out, state.ema, overwrite=True)
+        (out / HEAD_FILE).unlink(missing_ok=True)
+        if state.head is not None:
+            np.savez(out / HEAD_FILE, **jax.device_get(state.head))
+        (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
+        archive()
 
     # Compiled ahead, so that the first round's collection time (the reserve every later round's
     # time share is computed from) is collection alone: run 3 counted the ~40 s compile six times
@@ -429,6 +454,10 @@ def main(argv=None) -> dict:
         record["train_s"] = round(time.perf_counter() - start, 1)
         record["loss_last_100"] = losses[-1] if losses else None
         info["rounds"].append(record)
+        # Every round's weights are saved, so a command cut short at its limit still returns the
+        # last round's (policy.json says how far it got: "complete" false, the rounds so far).
+        info.update(steps=steps_done, stopped_early=stopped_early, complete=False)
+        save(state, info, losses, aux_losses)
 
     eval_ids = jnp.asarray(spread_tasks(args.envs, [1.0] * len(names)))
     final, eval_s = None, 0.0
@@ -444,26 +473,11 @@ def main(argv=None) -> dict:
     info.update(
         steps=steps_done,
         stopped_early=stopped_early,
+        complete=True,
         final_outcome=final,
         final_collect_s=round(eval_s, 1),
-        loss_curve_per_100_steps=[round(x, 5) for x in losses],
-        aux_loss_curve_per_100_steps=[round(x, 5) for x in aux_losses] if head is not None else [],
-        wall_s=round(time.perf_counter() - start_all, 1),
     )
-    info["dtype_trained"] = args.dtype
-    out = pathlib.Path(args.out or ROOT / "depthcache_jax" / "checkpoints" / saved_model.name)
-    models.save_params(out, state.ema, overwrite=True)
-    (out / HEAD_FILE).unlink(missing_ok=True)
-    if state.head is not None:
-        np.savez(out / HEAD_FILE, **jax.device_get(state.head))
-    (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
-
-    def archive():  # before the held-out run too, so a command cut short still returns weights
-        if args.archive:
-            with tarfile.open(args.archive, "w") as tar:
-                tar.add(out, arcname=out.name)
-
-    archive()
+    save(state, info, losses, aux_losses)  # before the held-out run, which may be cut short
     if args.heldout_seeds:
         info["heldout"] = heldout_success(
             names,

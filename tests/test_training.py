@@ -337,6 +337,45 @@ def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_pa
         np.testing.assert_array_equal(np.asarray(restored_head[name]), np.asarray(head[name]))
 
 
+def test_train_policy_smoke_run_saves_every_round_and_the_final_policy(
+    model, tmp_path, train_policy, monkeypatch
+):
+    """The GPU command's driver end to end at tiny sizes (``--small``: two rounds, a final
+    on-policy round). The archive is rewritten after every round, so a command stopped at its
+    limit still brings back the last round's weights; the last archive is the final policy."""
+    import json
+    import tarfile
+
+    def policy_json(archive):
+        with tarfile.open(archive) as tar:
+            return json.load(tar.extractfile("policy/policy.json"))
+
+    snapshots, real_tqdm = {}, train_policy.tqdm
+
+    def tqdm(iterable, desc, **kwargs):  # round 1 starts: what would a cut here bring back?
+        if desc == "train round 1":
+            snapshots["after round 0"] = policy_json(tmp_path / "run.tar")
+        return real_tqdm(iterable, desc=desc, **kwargs)
+
+    monkeypatch.setattr(train_policy, "tqdm", tqdm)
+    info = train_policy.main(
+        ["--small", "--out", str(tmp_path / "policy"), "--archive", str(tmp_path / "run.tar")]
+    )
+    cut = snapshots["after round 0"]
+    assert cut["complete"] is False and len(cut["rounds"]) == 1 and cut["steps"] == 3
+    final = policy_json(tmp_path / "run.tar")
+    assert final["complete"] is True and len(final["rounds"]) == 2
+    assert final["steps"] == info["steps"] == 5
+    assert sorted(final["final_outcome"]) == sorted(sim.TASK_NAMES)
+    assert len(final["loss_curve_per_100_steps"]) == 2  # one partial window per round
+    # The archive holds the run's EMA weights in the layout --init (and the package) load.
+    restored, head = train_policy.load_initial(str(tmp_path / "run.tar"), model)
+    assert head is None
+    saved, _ = train_policy.load_initial(str(tmp_path / "policy"), model)
+    for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(saved), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_probe_fit_compares_variants_on_the_same_data(tmp_path):
     """`experiments/probe_fit.py` at tiny sizes: one row per aux weight, held-out metrics finite,
     the head's position error only where there is a head."""
