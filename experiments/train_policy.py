@@ -354,8 +354,9 @@ def main(argv=None) -> dict:
             with tarfile.open(args.archive, "w") as tar:
                 tar.add(out, arcname=out.name)
 
-    def save(state, info, losses, aux_losses):
-        """The EMA weights (+ head) and ``policy.json`` into ``out``, then the archive."""
+    def save(state):
+        """The EMA weights (+ head) and ``info`` as ``policy.json`` into ``out``, then the
+        archive (the loss curves so far and the wall time are written into ``info`` first)."""
         info.update(
             loss_curve_per_100_steps=[round(x, 5) for x in losses],
             aux_loss_curve_per_100_steps=[round(x, 5) for x in aux_losses]
@@ -457,7 +458,7 @@ def main(argv=None) -> dict:
         # Every round's weights are saved, so a command cut short at its limit still returns the
         # last round's (policy.json says how far it got: "complete" false, the rounds so far).
         info.update(steps=steps_done, stopped_early=stopped_early, complete=False)
-        save(state, info, losses, aux_losses)
+        save(state)
 
     eval_ids = jnp.asarray(spread_tasks(args.envs, [1.0] * len(names)))
     final, eval_s = None, 0.0
@@ -477,7 +478,7 @@ def main(argv=None) -> dict:
         final_outcome=final,
         final_collect_s=round(eval_s, 1),
     )
-    save(state, info, losses, aux_losses)  # before the held-out run, which may be cut short
+    save(state)  # before the held-out run, which may be cut short
     if args.heldout_seeds:
         info["heldout"] = heldout_success(
             names,
