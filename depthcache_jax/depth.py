@@ -9,7 +9,9 @@ r_min, never an edge, static, ignored by re-initialization).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 # Depths below this are treated as holes (some sensors report tiny positive values for "no return").
@@ -28,6 +30,56 @@ def to_patches(image: Array, grid: tuple[int, int]) -> Array:
     patch_h, patch_w = height // rows, width // cols
     blocks = image.reshape(rows, patch_h, cols, patch_w).transpose(0, 2, 1, 3)
     return blocks.reshape(rows * cols, patch_h * patch_w)
+
+
+def sort_network(values: Float[Array, "... n"]) -> Float[Array, "... n"]:
+    """Ascending sort along the last axis by a bitonic network of element-wise min/max.
+
+    XLA:CPU sorts a row by calling a comparator per comparison, which made the per-patch median
+    most of `step`'s CPU time (pi0.5 layout: 2 × 256 rows of 196 pixels). The network is
+    ``log2(n)·(log2(n)+1)/2`` stages of vectorised min/max with the sorted axis leading, so every
+    stage runs over all rows at once: ≈ 13× faster than ``jnp.sort`` on a 2-core CPU. The row
+    length is padded to a power of two with ``+inf``. Values must not be NaN (min/max propagate
+    it; ``jnp.sort`` puts it last): `patch_depth` sorts only valid pixels and ``+inf``.
+
+    >>> sort_network(jnp.array([3.0, 1.0, jnp.inf, 2.0, 1.0])).tolist()
+    [1.0, 1.0, 2.0, 3.0, inf]
+    """
+    n = values.shape[-1]
+    size = 1 << max(0, (n - 1).bit_length())
+    x = jnp.moveaxis(values, -1, 0)
+    if size != n:
+        x = jnp.concatenate([x, jnp.full((size - n, *x.shape[1:]), jnp.inf, x.dtype)])
+    lanes = x.shape[1:]
+    span = 2
+    while span <= size:  # merge bitonic runs of length `span`
+        half = span // 2
+        while half >= 1:  # compare elements `half` apart, in blocks of 2·half
+            blocks = size // (2 * half)
+            pairs = x.reshape(blocks, 2, half, *lanes)
+            first, second = pairs[:, 0], pairs[:, 1]
+            low, high = jnp.minimum(first, second), jnp.maximum(first, second)
+            # A block sorts ascending when its position inside the run of length `span` is even.
+            ascending = ((np.arange(blocks) * 2 * half) & span) == 0
+            ascending = jnp.asarray(ascending).reshape(blocks, *([1] * (len(lanes) + 1)))
+            x = jnp.stack(
+                [jnp.where(ascending, low, high), jnp.where(ascending, high, low)], axis=1
+            ).reshape(size, *lanes)
+            half //= 2
+        span *= 2
+    return jnp.moveaxis(x[:n], 0, -1)
+
+
+def _sort_rows(values: Float[Array, "P n"]) -> Float[Array, "P n"]:
+    """Rows sorted ascending: the min/max network on the CPU, XLA's own sort elsewhere.
+
+    XLA:GPU sorts short rows in one kernel, while the network is ~36 element-wise stages;
+    `experiments/profile_step.py` times both on the device (stages ``patch_depth median`` and
+    ``pixel sort: XLA sort`` and ``pixel sort: min/max network``).
+    """
+    return jax.lax.platform_dependent(
+        values, cpu=sort_network, default=lambda rows: jnp.sort(rows, axis=-1)
+    )
 
 
 def patch_depth(
@@ -54,7 +106,7 @@ def patch_depth(
     valid = to_patches(valid_pixels(depth), grid)
     count = valid.sum(axis=1)
     if reduce == "median":
-        ordered = jnp.sort(jnp.where(valid, pixels, jnp.inf), axis=1)
+        ordered = _sort_rows(jnp.where(valid, pixels, jnp.inf))
         low = jnp.maximum(count - 1, 0) // 2
         high = jnp.maximum(count, 1) // 2
         value = 0.5 * (

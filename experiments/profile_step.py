@@ -41,7 +41,7 @@ from common import run_record
 
 from depthcache_jax import DepthCacheConfig, init, step
 from depthcache_jax.config import pi05_views
-from depthcache_jax.depth import edge_strength, patch_depth
+from depthcache_jax.depth import edge_strength, patch_depth, sort_network, to_patches
 from depthcache_jax.matching import bipartite_round, group_tokens, reduce_views
 from depthcache_jax.partition import partition
 from depthcache_jax.protection import protection_set
@@ -157,6 +157,16 @@ def stage_functions(cfg: DepthCacheConfig, state, frame) -> dict:
         "sanitize_views (both views)": (lambda t: sanitize_views(t), (tuple(frame.tokens),)),
         "patch_depth median": (
             lambda d: patch_depth(d, view.grid, "median", cfg.min_valid_fraction),
+            (depth_map,),
+        ),
+        # The median's per-patch pixel sort both ways: `patch_depth` uses the min/max network on
+        # the CPU and XLA's sort elsewhere; these two rows say which is faster on this device.
+        "pixel sort: XLA sort": (
+            lambda d: jnp.sort(to_patches(d, view.grid), axis=-1),
+            (depth_map,),
+        ),
+        "pixel sort: min/max network": (
+            lambda d: sort_network(to_patches(d, view.grid)),
             (depth_map,),
         ),
         "patch_depth mean": (

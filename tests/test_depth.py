@@ -1,12 +1,13 @@
 """depth.py against a NumPy reference: patch median/mean over valid pixels, edges, holes."""
 
 import core_reference as ref
+import jax
 import jax.numpy as jnp
 import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from depthcache_jax.depth import edge_strength, patch_depth, valid_pixels
+from depthcache_jax.depth import edge_strength, patch_depth, sort_network, valid_pixels
 
 GRID = (4, 4)
 
@@ -47,6 +48,36 @@ def test_patch_depth_matches_reference(depth, reduce):
     assert np.isfinite(np.asarray(got)).all()
     ok = np.isfinite(depth) & (depth > 1e-6)
     np.testing.assert_allclose(np.asarray(fraction), _blocks(ok).mean(axis=1), rtol=1e-6)
+
+
+@given(
+    st.integers(1, 3),
+    st.integers(1, 70),
+    st.integers(0, 2**31 - 1),
+)
+def test_sort_network_matches_numpy_sort(rows, length, seed):
+    # Few distinct values, so ties are common; ±inf and negatives included. Lengths that are not
+    # powers of two exercise the +inf padding.
+    pool = np.array([-2.5, -0.0, 0.0, 0.5, 1.0, 3.0, np.inf, -np.inf], np.float32)
+    values = np.random.default_rng(seed).choice(pool, size=(rows, length))
+    np.testing.assert_array_equal(np.asarray(sort_network(jnp.asarray(values))), np.sort(values))
+
+
+def test_sort_network_under_jit_and_vmap_sorts_each_row():
+    # pi0.5's patch: 14 × 14 = 196 pixels, padded to 256 inside the network.
+    values = np.random.default_rng(0).uniform(0.3, 4.0, size=(3, 5, 196)).astype(np.float32)
+    values[1, 2, :100] = np.inf
+    got = jax.jit(jax.vmap(sort_network))(jnp.asarray(values))
+    np.testing.assert_array_equal(np.asarray(got), np.sort(values, axis=-1))
+
+
+def test_median_on_cpu_compiles_without_xla_sort():
+    # The reason for the network: XLA:CPU's sort calls a comparator per comparison, and it was
+    # most of `step`'s CPU time. The CPU program of the median must not contain one.
+    depth = jnp.ones((224, 224), jnp.float32)
+    hlo = jax.jit(lambda d: patch_depth(d, (16, 16), "median")).lower(depth).compile().as_text()
+    assert " sort(" not in hlo
+    assert " sort(" in jax.jit(lambda d: jnp.sort(d, axis=1)).lower(depth).compile().as_text()
 
 
 def test_invalid_pixels():
