@@ -50,17 +50,16 @@ def test_patch_depth_matches_reference(depth, reduce):
     np.testing.assert_allclose(np.asarray(fraction), _blocks(ok).mean(axis=1), rtol=1e-6)
 
 
-@given(
-    st.integers(1, 3),
-    st.integers(1, 70),
-    st.integers(0, 2**31 - 1),
-)
-def test_sort_network_matches_numpy_sort(rows, length, seed):
+_SORT = jax.jit(sort_network)
+
+
+@given(st.sampled_from([1, 2, 3, 8, 13, 49]), st.integers(0, 2**31 - 1))
+def test_sort_network_matches_numpy_sort(length, seed):
     # Few distinct values, so ties are common; ±inf and negatives included. Lengths that are not
-    # powers of two exercise the +inf padding.
+    # powers of two exercise the +inf padding. A few lengths only: each one is a compile.
     pool = np.array([-2.5, -0.0, 0.0, 0.5, 1.0, 3.0, np.inf, -np.inf], np.float32)
-    values = np.random.default_rng(seed).choice(pool, size=(rows, length))
-    np.testing.assert_array_equal(np.asarray(sort_network(jnp.asarray(values))), np.sort(values))
+    values = np.random.default_rng(seed).choice(pool, size=(3, length))
+    np.testing.assert_array_equal(np.asarray(_SORT(jnp.asarray(values))), np.sort(values))
 
 
 def test_sort_network_under_jit_and_vmap_sorts_each_row():
