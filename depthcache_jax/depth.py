@@ -73,9 +73,9 @@ def sort_network(values: Float[Array, "... n"]) -> Float[Array, "... n"]:
 def _sort_rows(values: Float[Array, "P n"]) -> Float[Array, "P n"]:
     """Rows sorted ascending: the min/max network on the CPU, XLA's own sort elsewhere.
 
-    XLA:GPU sorts short rows in one kernel, while the network is ~36 element-wise stages;
-    `experiments/profile_step.py` times both on the device (stages ``patch_depth median`` and
-    ``pixel sort: XLA sort`` and ``pixel sort: min/max network``).
+    On a GPU the network's ~36 element-wise stages may each be a kernel launch, against XLA's own
+    sort kernels; which is faster there is to be measured, not assumed: `experiments/profile_step.py`
+    times both on the device (stages ``pixel sort: XLA sort`` and ``pixel sort: min/max network``).
     """
     return jax.lax.platform_dependent(
         values, cpu=sort_network, default=lambda rows: jnp.sort(rows, axis=-1)
