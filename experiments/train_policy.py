@@ -49,10 +49,12 @@ round's weights; ``policy.json``'s ``complete`` says whether the run reached its
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import pathlib
 import sys
 import tarfile
+import tempfile
 import time
 
 from depthcache_jax import xla_flags  # noqa: E402
@@ -78,32 +80,34 @@ DEFAULT_ROUNDS = "1:0.3:1500,0.7:0.15:1200,0.4:0.1:1200,0.2:0.05:1200,0:0:1400"
 HEAD_FILE = "aux_head.npz"
 
 
-def checkpoint_dir(path: str) -> pathlib.Path:
+@contextlib.contextmanager
+def checkpoint_dir(path: str):
     """The checkpoint directory at ``path``, or the one inside a ``.tar`` (as `main` writes under
-    ``--archive``), unpacked into a temporary directory."""
-    import tempfile
-
+    ``--archive``), unpacked into a temporary directory that is removed on leaving the block."""
     path = pathlib.Path(path)
     if path.suffix != ".tar":
-        return path
-    target = pathlib.Path(tempfile.mkdtemp(prefix="policy_init_"))
-    with tarfile.open(path) as archive:
-        archive.extractall(target, filter="data")
-    dirs = [d for d in target.iterdir() if d.is_dir()]
-    if len(dirs) != 1:
-        raise SystemExit(f"--init: {path} should hold one checkpoint folder, found {dirs}")
-    return dirs[0]
+        yield path
+        return
+    with tempfile.TemporaryDirectory(prefix="policy_init_") as tmp:
+        target = pathlib.Path(tmp)
+        with tarfile.open(path) as archive:
+            archive.extractall(target, filter="data")
+        dirs = [d for d in target.iterdir() if d.is_dir()]
+        if len(dirs) != 1:
+            raise SystemExit(f"--init: {path} should hold one checkpoint folder, found {dirs}")
+        yield dirs[0]
 
 
 def load_initial(path: str, model) -> tuple[dict, dict | None]:
     """``(params, head)`` of the checkpoint at ``path`` (directory or ``.tar``): float32 params,
-    and the auxiliary head saved with them (None if the run had none)."""
-    folder = checkpoint_dir(path)
-    params = models.load_openpi_params(folder, model, dtype=jnp.float32)
-    head = None
-    if (folder / HEAD_FILE).exists():
-        with np.load(folder / HEAD_FILE) as saved:
-            head = {k: jnp.asarray(saved[k]) for k in saved.files}
+    and the auxiliary head saved with them (None if the run had none). Both are read into memory,
+    so an unpacked ``.tar`` leaves nothing behind."""
+    with checkpoint_dir(path) as folder:
+        params = models.load_openpi_params(folder, model, dtype=jnp.float32)
+        head = None
+        if (folder / HEAD_FILE).exists():
+            with np.load(folder / HEAD_FILE) as saved:
+                head = {k: jnp.asarray(saved[k]) for k in saved.files}
     return params, head
 
 

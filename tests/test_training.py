@@ -1,5 +1,8 @@
 """Training code paths on CPU with the tiny model: multi-task reset, DAgger collection, dataset, BC step."""
 
+import pathlib
+import tempfile
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -321,7 +324,10 @@ def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_pa
     with tarfile.open(tmp_path / "run.tar", "w") as archive:
         archive.add(tmp_path / "policy_small", arcname="policy_small")
     for source in (tmp_path / "run.tar", tmp_path / "policy_small"):
+        unpacked = set(pathlib.Path(tempfile.gettempdir()).glob("policy_init_*"))
         restored, head = train_policy.load_initial(str(source), model)
+        # The .tar's unpacked copy is gone once the params are in memory.
+        assert set(pathlib.Path(tempfile.gettempdir()).glob("policy_init_*")) == unpacked
         assert head is None  # that run trained no auxiliary head
         for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(trained), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
