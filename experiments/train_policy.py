@@ -238,6 +238,12 @@ def main(argv=None) -> dict:
         "--eval-rounds", type=int, default=2, help="final on-policy rounds of --envs (equal tasks)"
     )
     parser.add_argument("--dtype", default="bfloat16", help="compute dtype while training")
+    parser.add_argument(
+        "--runtime",
+        default="fast",
+        choices=("fast", "reference"),
+        help="model runtime of the loss and of the policy's rollouts (experiments/bench_train.py)",
+    )
     parser.add_argument("--batch", type=int, default=128)
     parser.add_argument("--lr", type=float, default=3e-4)
     parser.add_argument("--shift", type=int, default=3, help="random-shift augmentation (px)")
@@ -301,7 +307,7 @@ def main(argv=None) -> dict:
     if args.model == "tiny":
         model = model.replace(cameras=model.cameras[:2])
     saved_model = model
-    model = model.replace(dtype=args.dtype)  # params stay float32 (param_dtype)
+    model = model.replace(dtype=args.dtype, runtime=args.runtime)  # params stay float32
     start_all = time.perf_counter()
     bank = training.make_task_bank(
         names,
@@ -350,6 +356,7 @@ def main(argv=None) -> dict:
         "aux_loss_curve_per_100_steps": [],
     }
     info["dtype_trained"] = args.dtype
+    info["runtime"] = args.runtime
     data, losses, aux_losses, steps_done, stopped_early = None, [], [], 0, False
     out = pathlib.Path(args.out or ROOT / "depthcache_jax" / "checkpoints" / saved_model.name)
 
@@ -538,6 +545,7 @@ def render_markdown(info: dict) -> str:
         f"- batch {info['batch']}, lr {info['lr']}, shift augmentation {info['shift']} px, "
         f"auxiliary position loss weight {info.get('aux_weight', 0.0)}, "
         f"padded-dims weight {info.get('pad_weight', 1.0)}, "
+        f"{info.get('runtime', 'reference')} runtime, "
         f"{info['steps']} updates, wall {info['wall_s']} s"
         + (" (rounds cut to their share of the time budget)" if info["stopped_early"] else ""),
         "",

@@ -149,6 +149,15 @@ def test_cudnn_attention_branch_matches_reference(params, runtime, batch, monkey
     tokens = models.encode_images(config, runtime, batch["images"])
     for ours, theirs in zip(tokens, models.encode_images(REFERENCE, params, batch["images"])):
         np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-5)
+    # training differentiates through the branch (the mask as a bias, padded query rows)
+    kwargs = {"image_sizes": batch["sizes"]}
+    ours, grads = jax.value_and_grad(functools.partial(_loss, config))(params, batch, kwargs)
+    theirs, ref_grads = jax.value_and_grad(functools.partial(_loss, REFERENCE))(
+        params, batch, kwargs
+    )
+    np.testing.assert_allclose(ours, theirs, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4 * (float(jnp.abs(b).max()) + 1e-12))
 
 
 @pytest.mark.skipif(jax.default_backend() == "gpu", reason="cuDNN may be available")
@@ -190,3 +199,50 @@ def test_random_params_have_the_tree_and_dtype():
     assert all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(drawn))
     ada = drawn["PaliGemma"]["llm"]["layers"]["pre_attention_norm_1"]["Dense_0"]["kernel"]
     assert float(jnp.abs(ada).max()) > 0  # unlike init_params, the adaptive norms are live
+
+
+def _loss(config, params, b, kwargs):
+    actions = jnp.asarray(np.random.default_rng(4).normal(size=b["noise"].shape), jnp.float32)
+    return models.compute_loss(
+        config, params, b["image_tokens"], b["image_mask"], kwargs.get("positions"),
+        b["text_tokens"], b["text_mask"], actions, jax.random.key(5), noise=b["noise"],
+        time=jnp.array([0.3, 0.8]), image_sizes=kwargs.get("image_sizes"),
+    ).mean()  # fmt: skip
+
+
+def test_training_loss_and_gradients_match_the_joint_pass(params, batch):
+    """The fast training path (prefix pass, then one suffix pass at each example's own time)
+    gives openpi's joint block-causal pass's loss and gradients, with the masked camera, padded
+    text, proportional attention and position ids."""
+    cases = ({}, {"image_sizes": batch["sizes"]}, {"positions": batch["positions"]})
+    for kwargs in cases:
+        ref_loss, ref_grads = jax.value_and_grad(functools.partial(_loss, REFERENCE))(
+            params, batch, kwargs
+        )
+        loss, grads = jax.value_and_grad(functools.partial(_loss, FAST))(params, batch, kwargs)
+        np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)
+        flat_ref = jax.tree.leaves_with_path(ref_grads)
+        for (path, ours), (_, theirs) in zip(jax.tree.leaves_with_path(grads), flat_ref):
+            scale = float(jnp.abs(theirs).max()) + 1e-12
+            err = float(jnp.abs(ours - theirs).max())
+            assert err <= 1e-4 * scale, (jax.tree_util.keystr(path), err, scale)
+        assert float(jnp.abs(ref_grads["action_out_proj"]["kernel"]).sum()) > 0
+
+
+def test_training_velocity_two_times_differ_per_example(params, batch):
+    """Each example's velocity follows its own time: swapping the times of two identical
+    examples swaps their velocities (the modulations are per example, not shared)."""
+    b = jax.tree.map(lambda x: jnp.stack([x[0], x[0]]) if x.ndim else x, dict(batch, images=None))
+    args = (b["image_tokens"], b["image_mask"], None, b["text_tokens"], b["text_mask"], b["noise"])
+    v = pi05.joint_velocity(FAST, params, *args, jnp.array([0.2, 0.9]))
+    swapped = pi05.joint_velocity(FAST, params, *args, jnp.array([0.9, 0.2]))
+    np.testing.assert_allclose(v[0], swapped[1], rtol=1e-6, atol=1e-6)
+    assert float(jnp.abs(v[0] - v[1]).max()) > 1e-3
+    reference = pi05.joint_velocity(REFERENCE, params, *args, jnp.array([0.2, 0.9]))
+    np.testing.assert_allclose(v, reference, rtol=1e-4, atol=1e-5)
+
+
+def test_joint_velocity_rejects_a_time_per_batch_mismatch(params, batch):
+    args = (batch["image_tokens"], batch["image_mask"], None, batch["text_tokens"])
+    with pytest.raises(ValueError, match=r"time: expected shape \(2,\)"):
+        pi05.joint_velocity(FAST, params, *args, batch["text_mask"], batch["noise"], jnp.ones(3))

@@ -101,7 +101,8 @@ class ModelConfig:
       runtime: ``"fast"`` (default): `encode_images` / `sample_actions` run the unrolled, fused
         inference runtime of `models.fast` (same parameters, same outputs up to float rounding);
         ``"reference"``: the linen modules with openpi's scans and loops (tests, comparisons).
-        Training (`compute_loss`) always uses the linen modules.
+        Training (`compute_loss`) follows the same switch (`fast.velocity`: a prefix pass, then
+        one suffix pass over its cache).
       attention_impl: prefix and SigLIP attention in the fast runtime: ``"auto"`` (cuDNN's fused
         flash attention on a CUDA GPU in bf16 where it compiles for the shapes, else the explicit
         softmax), ``"xla"`` (always the explicit softmax, as the reference computes it) or

@@ -200,27 +200,38 @@ def _layer_norm(x: jax.Array, params: Mapping[str, jax.Array], dtype) -> jax.Arr
 
 
 def cudnn_attention_supported(
-    query: jax.ShapeDtypeStruct, key: jax.ShapeDtypeStruct, with_bias: bool
+    query: jax.ShapeDtypeStruct,
+    key: jax.ShapeDtypeStruct,
+    with_bias: bool,
+    with_grad: bool = False,
 ) -> bool:
     """Whether cuDNN's fused attention compiles for these shapes here (False off a CUDA GPU).
 
     Compiles a probe once per signature; a cuDNN that rejects the shapes (head dim, version) makes
-    the runtime fall back to the explicit softmax instead of failing.
+    the runtime fall back to the explicit softmax instead of failing. ``with_grad`` probes the
+    backward pass too (training: JAX's cuDNN rule also differentiates the bias, which some
+    versions refuse for a batched bias).
     """
     if jax.default_backend() != "gpu":
         return False
     return _probe_cudnn(
-        tuple(query.shape), tuple(key.shape), jnp.dtype(query.dtype).name, with_bias
+        tuple(query.shape), tuple(key.shape), jnp.dtype(query.dtype).name, with_bias, with_grad
     )
 
 
 @functools.cache
-def _probe_cudnn(q_shape, k_shape, dtype, with_bias) -> bool:
+def _probe_cudnn(q_shape, k_shape, dtype, with_bias, with_grad=False) -> bool:
     spec = lambda shape: jax.ShapeDtypeStruct(shape, jnp.dtype(dtype))
     bias = spec((q_shape[0], q_shape[2], q_shape[1], k_shape[1])) if with_bias else None
 
     def attend(q, k, v, b):
         return jax.nn.dot_product_attention(q, k, v, bias=b, scale=1.0, implementation="cudnn")
+
+    if with_grad:
+        forward = attend
+        attend = jax.grad(
+            lambda q, k, v, b: forward(q, k, v, b).astype(jnp.float32).sum(), (0, 1, 2)
+        )
 
     try:
         jax.jit(attend).lower(spec(q_shape), spec(k_shape), spec(k_shape), bias).compile()
@@ -229,12 +240,12 @@ def _probe_cudnn(q_shape, k_shape, dtype, with_bias) -> bool:
     return True
 
 
-def _use_cudnn(config: ModelConfig, query, key, with_bias: bool) -> bool:
+def _use_cudnn(config: ModelConfig, query, key, with_bias: bool, with_grad: bool = False) -> bool:
     if config.attention_impl == "xla" or query.dtype not in (jnp.bfloat16, jnp.float16):
         return False
     if config.attention_impl == "cudnn":
         return True
-    return cudnn_attention_supported(query, key, with_bias)
+    return cudnn_attention_supported(query, key, with_bias, with_grad)
 
 
 # ---- SigLIP ---------------------------------------------------------------------------------------
@@ -315,7 +326,9 @@ def _text_statistic(probs, weight, heads: int):
     return jnp.einsum("bkgts,bt->bs", probs, weight.astype(jnp.float32)) / heads
 
 
-def _prefix_attention(config: ModelConfig, q, k, v, mask, key_bias, weight, num_text, want_stat):
+def _prefix_attention(
+    config: ModelConfig, q, k, v, mask, key_bias, weight, num_text, want_stat, differentiable=False
+):
     """Bidirectional attention of the prefix over itself; returns ``(encoded, stat | None)``.
 
     ``mask`` ``[B, T]`` marks valid tokens (q attends k iff both valid); ``weight`` ``[B, T]`` is
@@ -324,7 +337,7 @@ def _prefix_attention(config: ModelConfig, q, k, v, mask, key_bias, weight, num_
     kv_heads = k.shape[2]
     heads = q.shape[2]
     attn_mask = mask[:, None, :] & mask[:, :, None]
-    if _use_cudnn(config, q, k, with_bias=True):
+    if _use_cudnn(config, q, k, with_bias=True, with_grad=differentiable):
         allowed = attn_mask | jnp.eye(mask.shape[1], dtype=bool)[None]  # no all-masked row
         bias = jnp.where(allowed, 0.0, jnp.finfo(q.dtype).min / 2)
         if key_bias is not None:
@@ -349,12 +362,16 @@ def _prefix_attention(config: ModelConfig, q, k, v, mask, key_bias, weight, num_
     return encoded.reshape(q.shape), stat
 
 
-def _prefix_layer(config, layer, x, positions, mask, key_bias, weight, num_text, want_stat):
+def _prefix_layer(
+    config, layer, x, positions, mask, key_bias, weight, num_text, want_stat, differentiable=False
+):
     """One expert-0 layer over the prefix; returns ``(x, (k, v), stat | None)``."""
     dtype = x.dtype
     y = (_rms(x) * (1.0 + layer["attn_norm"])).astype(dtype)
     q, k, v = _qkv(config, layer, y, positions)
-    encoded, stat = _prefix_attention(config, q, k, v, mask, key_bias, weight, num_text, want_stat)
+    encoded, stat = _prefix_attention(
+        config, q, k, v, mask, key_bias, weight, num_text, want_stat, differentiable
+    )
     x = x + encoded.reshape(x.shape[0], x.shape[1], -1) @ layer["out"]
     y = (_rms(x) * (1.0 + layer["ffw_norm"])).astype(dtype)
     x = x + _geglu(layer, y)
@@ -402,9 +419,10 @@ def _suffix_layer(config, layer, mod_attn, mod_ffw, x, positions, cache):
 # ---- sampling -------------------------------------------------------------------------------------
 
 
-def _modulations(config: ModelConfig, params: RuntimeParams, times: np.ndarray):
+def _modulations(config: ModelConfig, params: RuntimeParams, times):
     """Every adaRMS modulation of every Euler step, computed once: ``(attn [depth, S, 3W],
-    ffw [depth, S, 3W], final [S, 3W])`` in the compute dtype.
+    ffw [depth, S, 3W], final [S, 3W])`` in the compute dtype (``times`` ``[S]``: the Euler times,
+    or one training time per example).
 
     The time MLP runs in f32 and each ``Dense_0`` in the compute dtype, as openpi does per step;
     here all ``S = num_steps`` conditions go through each weight in one product.
@@ -462,11 +480,14 @@ def prefix_pass(
     image_sizes: jax.Array | None,
     layers: tuple[int, ...],
     prune: Any,
+    differentiable: bool = False,
 ) -> tuple[PrefixCache, jax.Array, jax.Array]:
     """The prefix expert over ``[image | text]``: ``(cache, attention [B, T_img], kept [B, T_img])``.
 
-    ``attention`` is `pi05.sample_actions`'s (the text→image statistic averaged over ``layers``);
-    with ``prune`` (FastV) the layers from ``prune.layer`` on run on the kept tokens only.
+    ``attention`` is `pi05.sample_actions`'s (the text→image statistic averaged over ``layers``;
+    zeros when ``layers`` is empty); with ``prune`` (FastV) the layers from ``prune.layer`` on run
+    on the kept tokens only. ``differentiable`` (static) is set when the pass is under
+    ``jax.grad`` (`velocity`): cuDNN attention is then used only where its backward compiles too.
     """
     from depthcache_jax.models.pi05 import _key_bias, _take, _text_query_weight, prefix_positions
 
@@ -500,7 +521,7 @@ def prefix_pass(
             bias = None if bias is None else select(bias)
         hidden, (k, v), stat = _prefix_layer(
             config, layer, hidden, positions, mask, bias, weight, num_text,
-            layer_index in needed,
+            layer_index in needed, differentiable,
         )  # fmt: skip
         caches.append((k, v, mask, bias))
         if stat is not None:
@@ -509,8 +530,11 @@ def prefix_pass(
                 full = jnp.zeros((batch, num_image), jnp.float32)
                 image_stat = full.at[jnp.arange(batch)[:, None], index].set(image_stat)
             stats[layer_index] = image_stat
-    attention = jnp.mean(jnp.stack([stats[layer] for layer in layers]), axis=0)
-    attention = jnp.where(image_mask, attention, 0.0)
+    if layers:
+        attention = jnp.mean(jnp.stack([stats[layer] for layer in layers]), axis=0)
+        attention = jnp.where(image_mask, attention, 0.0)
+    else:
+        attention = jnp.zeros((batch, num_image), jnp.float32)
     cache = PrefixCache(*map(tuple, zip(*caches, strict=True)), offset=offset)
     return cache, attention, kept
 
@@ -537,8 +561,15 @@ def euler_step(
     from depthcache_jax.models.pi05 import euler_update
 
     params = prepare(config, params)
+    v_t = _suffix_velocity(config, params, cache, step_modulations, x_t)
+    return euler_update(x_t, v_t, config.num_steps)
+
+
+def _suffix_velocity(config: ModelConfig, params: RuntimeParams, cache, mods, x_t) -> jax.Array:
+    """``v(x_t)``: the action expert over ``cache``; ``mods`` = ``(attn [depth, .., 3W],
+    ffw [depth, .., 3W], final [.., 3W])``, broadcast against the ``[B, H, W]`` hidden state."""
     dtype = jnp.dtype(config.dtype)
-    step_attn, step_ffw, step_final = step_modulations
+    step_attn, step_ffw, step_final = mods
     horizon = x_t.shape[1]
     positions = cache.offset[:, None] + jnp.arange(horizon, dtype=jnp.int32)[None, :]
     hidden = _dense(params.heads["action_in_proj"], x_t).astype(dtype)
@@ -549,8 +580,37 @@ def euler_step(
             layer_cache + (cache.biases[index],),
         )  # fmt: skip
     out, _ = _ada_norm(hidden, step_final)
-    v_t = _dense(params.heads["action_out_proj"], out)
-    return euler_update(x_t, v_t, config.num_steps)
+    return _dense(params.heads["action_out_proj"], out)
+
+
+def velocity(
+    config: ModelConfig,
+    params: Any,
+    image_tokens: jax.Array,
+    image_mask: jax.Array,
+    image_positions: jax.Array | None,
+    text_tokens: jax.Array,
+    text_mask: jax.Array,
+    x_t: jax.Array,
+    time: jax.Array,
+    image_sizes: jax.Array | None,
+) -> jax.Array:
+    """`pi05.joint_velocity` on the fast runtime (inputs already checked): ``v_t [B, H, A]`` f32.
+
+    The prefix never attends to the suffix, so openpi's joint block-causal pass equals a prefix
+    pass (its K/V, no attention statistic) followed by one suffix pass over that cache — the
+    same two halves `sample` runs, here at one time ``t`` per example ``[B]`` (each example's
+    adaRMS modulations come from its own time). Differentiable: training's `compute_loss` runs it
+    under ``jax.grad`` (gradients flow through `prepare` to the openpi tree).
+    """
+    params = prepare(config, params)
+    cache, _, _ = prefix_pass(
+        config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask,
+        image_sizes, (), None, differentiable=True,
+    )  # fmt: skip
+    mod_attn, mod_ffw, mod_final = _modulations(config, params, time)  # [depth, B, 3W], [B, 3W]
+    mods = (mod_attn[:, :, None, :], mod_ffw[:, :, None, :], mod_final[:, None, :])
+    return _suffix_velocity(config, params, cache, mods, x_t).astype(jnp.float32)
 
 
 def sample(

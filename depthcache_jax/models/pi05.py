@@ -645,16 +645,31 @@ def joint_velocity(
     *,
     image_sizes: jax.Array | None = None,
 ) -> jax.Array:
-    """``v_t`` ``[B, H, A]`` from one joint pass over prefix and suffix (openpi's training path).
+    """``v_t`` ``[B, H, A]`` at time ``t`` ``[B]`` (openpi's training path).
 
-    Both experts run together in every layer with the block-causal mask (prefix ↔ prefix, suffix →
-    prefix and suffix ↔ suffix); it equals one suffix pass of `sample_actions` over the cache.
-    ``time`` is ``[B]``. Jitted (``config`` static).
+    The reference runtime runs both experts together in every layer with the block-causal mask
+    (prefix ↔ prefix, suffix → prefix and suffix ↔ suffix), as openpi does; the fast runtime
+    (`fast.velocity`, the default) computes the same function as a prefix pass then one suffix
+    pass over its K/V cache, with the unrolled, fused layers of inference.
     """
-    dtype = _dtype(config)
     _check_inputs(
         config, image_tokens, image_mask, image_positions, text_tokens, text_mask, image_sizes
     )
+    if x_t.ndim != 3 or x_t.shape[0] != image_tokens.shape[0]:
+        raise ValueError(
+            f"x_t: expected shape (B={image_tokens.shape[0]}, H, A), got {tuple(x_t.shape)}"
+        )
+    if time.shape != (x_t.shape[0],):
+        raise ValueError(f"time: expected shape ({x_t.shape[0]},), got {tuple(time.shape)}")
+    if config.runtime == "fast":
+        from depthcache_jax.models import fast
+
+        return fast.velocity(
+            config, params, image_tokens, image_mask, image_positions, text_tokens, text_mask,
+            x_t, time, image_sizes,
+        )  # fmt: skip
+    dtype = _dtype(config)
+    params = _tree(params)
     batch, horizon, _ = x_t.shape
     prefix = _embed_prefix(config, params, image_tokens, text_tokens)
     prefix_mask = jnp.concatenate([image_mask, text_mask], axis=1)
