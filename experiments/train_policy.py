@@ -448,6 +448,12 @@ def main(argv=None) -> dict:
             )
             steps_done += 1
             done_here += 1
+            if steps_done == 1:
+                # The first update compiles (~30 s on an H100): charged to the whole budget (the
+                # later rounds' shares shrink), not to round 0's own share of it.
+                jax.block_until_ready(loss)
+                info["train_compile_s"] = round(time.perf_counter() - start, 1)
+                start = time.perf_counter()
             window.append(loss)
             aux_window.append(state.aux_loss)
             if len(window) == 100:
