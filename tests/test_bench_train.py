@@ -1,21 +1,19 @@
-"""`experiments/bench_train.py` on the tiny model: both runtimes timed on the same updates."""
+"""`experiments/bench_train.py` on the tiny model (the driver's plumbing; that both runtimes take
+the same updates is `test_models_fast.test_training_loss_and_gradients_match_the_joint_pass`)."""
 
 import json
 
 from experiment_helpers import load_experiment
 
 
-def test_small_run_times_both_runtimes_on_the_same_updates(tmp_path):
+def test_small_run_times_each_runtime_and_writes_its_table(tmp_path):
     bench_train = load_experiment("bench_train")
-    result = bench_train.main(["--small", "--results", str(tmp_path)])
-    rows = {row["runtime"]: row for row in result["rows"]}
-    assert sorted(rows) == ["fast", "reference"]
-    for row in rows.values():
-        assert len(row["losses"]) == 3 and row["ms_per_step_median"] > 0
-    # float32: the two runtimes take the same updates, so their losses agree to rounding
-    assert rows["reference"]["loss_max_abs_diff_vs_first"] < 1e-4
-    assert rows["fast"]["losses"][0] != rows["fast"]["losses"][-1]  # the params did change
+    result = bench_train.main(["--small", "--runtimes", "fast", "--results", str(tmp_path)])
+    (row,) = result["rows"]
+    assert row["runtime"] == "fast" and row["loss_max_abs_diff_vs_first"] == 0.0
+    assert len(row["losses"]) == 3 and row["ms_per_step_median"] > 0
+    assert row["losses"][0] != row["losses"][-1]  # the updates changed the params
     saved = json.loads((tmp_path / "bench_train_cpu_small.json").read_text())
-    assert saved["git_commit"] and saved["batch"] == 4
+    assert saved["git_commit"] and saved["batch"] == 4 and saved["rows"] == result["rows"]
     table = (tmp_path / "bench_train_cpu_small.md").read_text()
-    assert "| fast |" in table and "| reference |" in table
+    assert "| fast |" in table and "1.00×" in table
