@@ -246,3 +246,15 @@ def test_joint_velocity_rejects_a_time_per_batch_mismatch(params, batch):
     args = (batch["image_tokens"], batch["image_mask"], None, batch["text_tokens"])
     with pytest.raises(ValueError, match=r"time: expected shape \(2,\)"):
         pi05.joint_velocity(FAST, params, *args, batch["text_mask"], batch["noise"], jnp.ones(3))
+
+
+def test_compute_loss_names_a_wrong_action_or_noise_shape(params, batch):
+    args = (batch["image_tokens"], batch["image_mask"], None, batch["text_tokens"])
+    unpadded = jnp.zeros((BATCH, FAST.action_horizon, 7))  # the sim's 7 dims, not padded
+    with pytest.raises(ValueError, match=rf"actions: expected shape \(B, H, {FAST.action_dim}\)"):
+        models.compute_loss(FAST, params, *args, batch["text_mask"], unpadded, jax.random.key(0))
+    with pytest.raises(ValueError, match="noise: expected shape"):
+        models.compute_loss(
+            FAST, params, *args, batch["text_mask"], batch["noise"], jax.random.key(0),
+            noise=batch["noise"][:, :3],
+        )  # fmt: skip

@@ -722,6 +722,13 @@ def compute_loss(
     is its plain mean) makes the mean over action dims a weighted one, ``Σ w_a e_a / Σ w_a``,
     e.g. to weigh down the zero padding of a robot with fewer than ``A`` action dims.
     """
+    if actions.ndim != 3 or actions.shape[-1] != config.action_dim:
+        raise ValueError(
+            f"actions: expected shape (B, H, {config.action_dim}) (normalised, padded to "
+            f"action_dim), got {tuple(actions.shape)}"
+        )
+    if noise is not None and noise.shape != actions.shape:
+        raise ValueError(f"noise: expected shape {tuple(actions.shape)}, got {tuple(noise.shape)}")
     noise_key, time_key = jax.random.split(key)
     batch = actions.shape[0]
     if noise is None:
