@@ -258,3 +258,19 @@ def test_compute_loss_names_a_wrong_action_or_noise_shape(params, batch):
             FAST, params, *args, batch["text_mask"], batch["noise"], jax.random.key(0),
             noise=batch["noise"][:, :3],
         )  # fmt: skip
+
+
+def test_training_asks_cudnn_for_a_backward_and_sampling_does_not(params, batch, monkeypatch):
+    """The prefix attention under `compute_loss` probes cuDNN with its gradient (a batched bias's
+    backward can be refused where the forward compiles); sampling probes the forward only."""
+    asked = []
+    monkeypatch.setattr(
+        fast, "cudnn_attention_supported", lambda q, k, bias, grad=False: asked.append(grad)
+    )
+    config = FAST.replace(name="tiny-probe-wiring", dtype="bfloat16")  # cuDNN is asked in bf16
+    bf16 = jax.tree.map(lambda x: x.astype(jnp.bfloat16), params)
+    _loss(config, bf16, batch, {})
+    assert asked and all(asked)
+    asked.clear()
+    _sample(config, bf16, batch)
+    assert asked and not any(asked)
