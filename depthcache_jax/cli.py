@@ -40,6 +40,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from depthcache_jax import xla_flags
+from depthcache_jax.overrides import parse_overrides
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -314,22 +315,6 @@ def run_synthetic(args: argparse.Namespace) -> dict:
         json.dump(summary, handle, indent=2)
     print("wrote " + ", ".join(paths.values()) + f", {os.path.join(args.out, 'summary.json')}")
     return summary
-
-
-def parse_overrides(items: Sequence[str]) -> dict:
-    """``["edge_threshold=0.3", ...]`` → ``{"edge_threshold": 0.3}`` (values are Python literals)."""
-    import ast
-
-    overrides = {}
-    for item in items:
-        field, sep, value = item.partition("=")
-        if not sep or not field.strip():
-            raise SystemExit(f"--set expects FIELD=VALUE, got {item!r}")
-        try:
-            overrides[field.strip()] = ast.literal_eval(value.strip())
-        except (ValueError, SyntaxError):
-            overrides[field.strip()] = value.strip()
-    return overrides
 
 
 def resolve_loop(args):

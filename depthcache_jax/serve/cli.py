@@ -96,7 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     from depthcache_jax import compressors
-    from depthcache_jax.cli import parse_overrides
+    from depthcache_jax.overrides import parse_overrides
     from depthcache_jax.serve import PolicyServer, ServedPolicy, get_spec
     from depthcache_jax.serve.policy import summary_line
 
