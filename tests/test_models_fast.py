@@ -9,7 +9,7 @@ import pytest
 from models_reference import random_params
 
 from depthcache_jax import models
-from depthcache_jax.models import fast, pi05
+from depthcache_jax.models import api, fast
 
 FAST = models.get_config("tiny")
 REFERENCE = FAST.replace(runtime="reference")
@@ -168,17 +168,17 @@ def test_auto_attention_is_xla_off_gpu():
 
 def test_fast_sample_compiles_once_per_shape(runtime, batch):
     config = FAST.replace(name="tiny-fast-trace-count")
-    before = pi05.TRACES["sample_actions"]
+    before = api.TRACES["sample_actions"]
     sample = functools.partial(_sample, config, runtime)
     sample(batch)
     sample(dict(batch, image_tokens=batch["image_tokens"] * 2, noise=batch["noise"] + 1))
-    assert pi05.TRACES["sample_actions"] - before == 1
+    assert api.TRACES["sample_actions"] - before == 1
     shorter = dict(
         batch, image_tokens=batch["image_tokens"][:, :40], image_mask=batch["image_mask"][:, :40]
     )
     sample(shorter)
     sample(dict(shorter, image_tokens=shorter["image_tokens"] + 1))
-    assert pi05.TRACES["sample_actions"] - before == 2
+    assert api.TRACES["sample_actions"] - before == 2
 
 
 def test_reference_runtime_rejects_runtime_params(runtime, batch):
@@ -234,18 +234,18 @@ def test_training_velocity_two_times_differ_per_example(params, batch):
     examples swaps their velocities (the modulations are per example, not shared)."""
     b = jax.tree.map(lambda x: jnp.stack([x[0], x[0]]) if x.ndim else x, dict(batch, images=None))
     args = (b["image_tokens"], b["image_mask"], None, b["text_tokens"], b["text_mask"], b["noise"])
-    v = pi05.joint_velocity(FAST, params, *args, jnp.array([0.2, 0.9]))
-    swapped = pi05.joint_velocity(FAST, params, *args, jnp.array([0.9, 0.2]))
+    v = api.joint_velocity(FAST, params, *args, jnp.array([0.2, 0.9]))
+    swapped = api.joint_velocity(FAST, params, *args, jnp.array([0.9, 0.2]))
     np.testing.assert_allclose(v[0], swapped[1], rtol=1e-6, atol=1e-6)
     assert float(jnp.abs(v[0] - v[1]).max()) > 1e-3
-    reference = pi05.joint_velocity(REFERENCE, params, *args, jnp.array([0.2, 0.9]))
+    reference = api.joint_velocity(REFERENCE, params, *args, jnp.array([0.2, 0.9]))
     np.testing.assert_allclose(v, reference, rtol=1e-4, atol=1e-5)
 
 
 def test_joint_velocity_rejects_a_time_per_batch_mismatch(params, batch):
     args = (batch["image_tokens"], batch["image_mask"], None, batch["text_tokens"])
     with pytest.raises(ValueError, match=r"time: expected shape \(2,\)"):
-        pi05.joint_velocity(FAST, params, *args, batch["text_mask"], batch["noise"], jnp.ones(3))
+        api.joint_velocity(FAST, params, *args, batch["text_mask"], batch["noise"], jnp.ones(3))
 
 
 def test_compute_loss_names_a_wrong_action_or_noise_shape(params, batch):

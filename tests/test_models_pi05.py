@@ -13,7 +13,7 @@ from hypothesis.extra.numpy import arrays
 from models_reference import prefix_attention, random_params
 
 from depthcache_jax import models
-from depthcache_jax.models import pi05
+from depthcache_jax.models import api, common, pi05
 
 CONFIG = models.get_config("tiny")
 BATCH, TEXT_LEN = 2, 16
@@ -77,7 +77,7 @@ def test_encode_images_shapes_and_input_kinds(params):
 
 def test_resize_with_pad_keeps_aspect_and_pads_black():
     image = jnp.ones((1, 16, 32, 3))
-    out = pi05.resize_with_pad(image, 32, 32)
+    out = common.resize_with_pad(image, 32, 32)
     assert out.shape == (1, 32, 32, 3)
     np.testing.assert_array_equal(out[0, :8], -1.0)
     np.testing.assert_array_equal(out[0, 24:], -1.0)
@@ -283,7 +283,7 @@ def test_cached_sampling_matches_joint_pass(params, batch):
     sizes = jnp.asarray(np.random.default_rng(7).integers(1, 5, batch["image_mask"].shape))
     for image_sizes in (None, sizes):
         actions, _ = _sample(params, batch, config=one_step, image_sizes=image_sizes)
-        velocity = pi05.joint_velocity(
+        velocity = api.joint_velocity(
             CONFIG, params, batch["image_tokens"], batch["image_mask"], None,
             batch["text_tokens"], batch["text_mask"], batch["noise"], jnp.ones((BATCH,)),
             image_sizes=image_sizes,
@@ -309,18 +309,18 @@ def test_compute_loss_and_grad_finite(params, batch):
 
 def test_sample_actions_compiles_once_per_token_length(params, batch):
     config = CONFIG.replace(name="tiny-trace-count")  # a fresh static config: a fresh cache
-    before = pi05.TRACES["sample_actions"]
+    before = api.TRACES["sample_actions"]
     sample = functools.partial(_sample, params, config=config)
     sample(batch)
     changed = dict(batch, image_tokens=batch["image_tokens"] + 1.0, noise=batch["noise"] * 2)
     sample(changed)
-    assert pi05.TRACES["sample_actions"] - before == 1
+    assert api.TRACES["sample_actions"] - before == 1
     shorter = dict(
         batch, image_tokens=batch["image_tokens"][:, :40], image_mask=batch["image_mask"][:, :40]
     )
     sample(shorter)
     sample(dict(shorter, image_tokens=shorter["image_tokens"] * 0.5))
-    assert pi05.TRACES["sample_actions"] - before == 2
+    assert api.TRACES["sample_actions"] - before == 2
 
 
 def test_input_errors_name_the_argument(params, batch):
@@ -399,7 +399,7 @@ def _resize_reference(images, height, width):
 @pytest.mark.parametrize("shape", [(180, 320), (100, 50)], ids=["shrink", "enlarge"])
 def test_resize_with_pad_antialiases_like_openpi(shape):
     noisy = np.random.default_rng(0).uniform(-1, 1, (2, *shape, 3)).astype(np.float32)
-    out = pi05.resize_with_pad(jnp.asarray(noisy), 224, 224)
+    out = common.resize_with_pad(jnp.asarray(noisy), 224, 224)
     assert out.shape == (2, 224, 224, 3)
     np.testing.assert_allclose(out, _resize_reference(jnp.asarray(noisy), 224, 224), atol=1e-6)
     if shape == (180, 320):  # a noisy shrink is where sampling and averaging differ
@@ -414,8 +414,8 @@ def test_euler_times_accumulate_dt_in_float32_like_openpi():
     for _ in range(10):
         times.append(time)
         time = np.float32(time + np.float32(-0.1))
-    np.testing.assert_array_equal(pi05.euler_times(10), np.asarray(times, np.float32))
-    assert pi05.euler_times(10)[3] != np.float32(0.7)  # the drift openpi's loop has
+    np.testing.assert_array_equal(common.euler_times(10), np.asarray(times, np.float32))
+    assert common.euler_times(10)[3] != np.float32(0.7)  # the drift openpi's loop has
 
 
 def test_bf16_heads_run_in_float32_and_modulation_in_bf16(params):

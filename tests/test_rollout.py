@@ -144,11 +144,11 @@ def test_no_retrace_across_episodes(setup, looped, batched):
     cfg, params, text = setup
     # `looped` made 5 calls over 3 episodes through one jitted step.
     assert len(_TRACED) == 1
-    traces = models.pi05.TRACES["sample_actions"]
+    traces = models.api.TRACES["sample_actions"]
     keys = jnp.stack([jax.random.key(5), jax.random.key(6)])
     _batched_rollout(cfg, params, text, keys)  # new seeds: cached
     _jitted_step(cfg, params, text, init_loop(cfg, jax.random.key(5)))
-    assert len(_TRACED) == 1 and models.pi05.TRACES["sample_actions"] == traces
+    assert len(_TRACED) == 1 and models.api.TRACES["sample_actions"] == traces
 
 
 def test_vmap_equals_loop_over_environments(setup, batched, looped):

@@ -12,14 +12,24 @@ Public API (the config is a frozen, hashable dataclass passed as a static argume
     )
     save_params("/tmp/ckpt", params)                  # <dir>/params, restorable by openpi
 
-``encode_images`` and ``sample_actions`` run the fast inference runtime (`models.fast`) unless
-``config.runtime == "reference"`` (the linen modules, openpi's control flow). For deployment,
-lay the weights out once: ``runtime = prepare_params(config, params)`` and pass ``runtime``.
+The entry points (`models.api`: ``encode_images``, ``sample_actions``, ``compute_loss``) check
+their inputs and run the fast inference runtime (`models.fast`) unless
+``config.runtime == "reference"`` (`models.pi05`: the linen modules, openpi's control flow); the
+two runtimes share their math through `models.common` and never import each other. For
+deployment, lay the weights out once: ``runtime = prepare_params(config, params)`` and pass
+``runtime``.
 
 ``models`` never imports the compressor; image tokens may come from anywhere (any static count,
 with a mask and explicit position ids).
 """
 
+from depthcache_jax.models.api import (
+    compute_loss,
+    concat_cameras,
+    encode_images,
+    joint_velocity,
+    sample_actions,
+)
 from depthcache_jax.models.checkpoint import (
     CheckpointError,
     check_params,
@@ -27,6 +37,7 @@ from depthcache_jax.models.checkpoint import (
     load_openpi_params,
     save_params,
 )
+from depthcache_jax.models.common import FastVPrune, prefix_positions
 from depthcache_jax.models.config import GemmaConfig, ModelConfig, SiglipConfig, get_config
 from depthcache_jax.models.fast import RuntimeParams, prepare_params
 from depthcache_jax.models.normalize import (
@@ -36,16 +47,7 @@ from depthcache_jax.models.normalize import (
     pad_to_dim,
     unnormalize,
 )
-from depthcache_jax.models.pi05 import (
-    FastVPrune,
-    compute_loss,
-    concat_cameras,
-    encode_images,
-    init_params,
-    prefix_positions,
-    random_params,
-    sample_actions,
-)
+from depthcache_jax.models.pi05 import init_params, random_params
 from depthcache_jax.models.tokenizer import (
     BuiltinTokenizer,
     SentencePieceTokenizer,
@@ -72,6 +74,7 @@ __all__ = [
     "encode_images",
     "get_config",
     "init_params",
+    "joint_velocity",
     "load_norm_stats",
     "load_openpi_params",
     "normalize",

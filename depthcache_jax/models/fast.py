@@ -52,6 +52,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from depthcache_jax.models.common import (
+    _key_bias,
+    _take,
+    _text_query_weight,
+    euler_times,
+    euler_update,
+    posemb_sincos,
+    prefix_positions,
+)
 from depthcache_jax.models.config import ModelConfig
 from depthcache_jax.models.gemma import BIG_NEG, _rms, apply_rope, embed_tokens
 
@@ -427,8 +436,6 @@ def _modulations(config: ModelConfig, params: RuntimeParams, times):
     The time MLP runs in f32 and each ``Dense_0`` in the compute dtype, as openpi does per step;
     here all ``S = num_steps`` conditions go through each weight in one product.
     """
-    from depthcache_jax.models.pi05 import posemb_sincos
-
     dtype = jnp.dtype(config.dtype)
     emb = posemb_sincos(
         jnp.asarray(times), config.action_expert.width, config.time_min_period,
@@ -484,13 +491,11 @@ def prefix_pass(
 ) -> tuple[PrefixCache, jax.Array, jax.Array]:
     """The prefix expert over ``[image | text]``: ``(cache, attention [B, T_img], kept [B, T_img])``.
 
-    ``attention`` is `pi05.sample_actions`'s (the text→image statistic averaged over ``layers``;
+    ``attention`` is `api.sample_actions`'s (the text→image statistic averaged over ``layers``;
     zeros when ``layers`` is empty); with ``prune`` (FastV) the layers from ``prune.layer`` on run
     on the kept tokens only. ``differentiable`` (static) is set when the pass is under
     ``jax.grad`` (`velocity`): cuDNN attention is then used only where its backward compiles too.
     """
-    from depthcache_jax.models.pi05 import _key_bias, _take, _text_query_weight, prefix_positions
-
     params = prepare(config, params)
     dtype = jnp.dtype(config.dtype)
     batch, num_image = image_mask.shape
@@ -541,9 +546,7 @@ def prefix_pass(
 
 def modulations(config: ModelConfig, params: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Every Euler step's adaRMS modulations, once per call: ``(attn [S, depth, 3W],
-    ffw [S, depth, 3W], final [S, 3W])`` for the ``S = num_steps`` times of `pi05.euler_times`."""
-    from depthcache_jax.models.pi05 import euler_times
-
+    ffw [S, depth, 3W], final [S, 3W])`` for the ``S = num_steps`` times of `common.euler_times`."""
     mod_attn, mod_ffw, mod_final = _modulations(
         config, prepare(config, params), euler_times(config.num_steps)
     )
@@ -558,8 +561,6 @@ def euler_step(
     ``step_modulations`` is one step's slice of `modulations` (``[depth, 3W]``, ``[depth, 3W]``,
     ``[3W]``); it reads only the action expert's matrices and the cache.
     """
-    from depthcache_jax.models.pi05 import euler_update
-
     params = prepare(config, params)
     v_t = _suffix_velocity(config, params, cache, step_modulations, x_t)
     return euler_update(x_t, v_t, config.num_steps)
@@ -595,7 +596,7 @@ def velocity(
     time: jax.Array,
     image_sizes: jax.Array | None,
 ) -> jax.Array:
-    """`pi05.joint_velocity` on the fast runtime (inputs already checked): ``v_t [B, H, A]`` f32.
+    """`api.joint_velocity` on the fast runtime (inputs already checked): ``v_t [B, H, A]`` f32.
 
     The prefix never attends to the suffix, so openpi's joint block-causal pass equals a prefix
     pass (its K/V, no attention statistic) followed by one suffix pass over that cache — the
@@ -626,7 +627,7 @@ def sample(
     layers: tuple[int, ...],
     prune: Any,
 ):
-    """`pi05.sample_actions` on the fast runtime (inputs already checked); same outputs.
+    """`api.sample_actions` on the fast runtime (inputs already checked), as `pi05.sample`.
 
     Returns ``(actions [B, H, A] f32, attention [B, T_img] f32, kept [B, T_img] bool)``.
     """
