@@ -85,6 +85,29 @@ def pad_box(height: int, width: int, size: int) -> tuple[int, int, int, int]:
     return new_height, new_width, int((size - new_height) / 2), int((size - new_width) / 2)
 
 
+def min_short_side(long_side: int, size: int) -> int:
+    """The shortest side an image with ``long_side`` may have so that `pad_box` keeps at least one
+    pixel of it at ``size`` (``int(short · size / long) ≥ 1``)."""
+    short = max(1, -(-long_side // size))
+    while pad_box(short, long_side, size)[0] < 1:  # float rounding of the ratio
+        short += 1
+    return short
+
+
+def check_resizable(key: str, shape: tuple[int, ...], size: int) -> None:
+    """Raises `ObservationError` when resize-with-pad to ``size × size`` would leave a side of
+    ``shape`` (``(H, W, ...)``) with no pixel (e.g. a 1×64 image at size 32)."""
+    height, width = shape[:2]
+    new_height, new_width, _, _ = pad_box(height, width, size)
+    if min(new_height, new_width) < 1:
+        long_side = max(height, width)
+        raise ObservationError(
+            f"{key}: an image of {height}×{width} pixels is too thin for the model's "
+            f"{size}×{size} resize-with-pad (a side would shrink to 0 pixels); with a long side of "
+            f"{long_side} the short side needs at least {min_short_side(long_side, size)} pixels"
+        )
+
+
 def resize_with_pad(image: np.ndarray, size: int) -> np.ndarray:
     """``[H, W, 3]`` uint8 → ``[size, size, 3]`` uint8: PIL bilinear into the centred box, zeros
     around it (openpi-client's ``image_tools.resize_with_pad``); unchanged when already square at
@@ -184,9 +207,15 @@ def to_vector(key: str, value) -> np.ndarray:
     array = np.atleast_1d(array)
     if array.ndim != 1:
         raise ObservationError(f"{key}: expected a vector of shape (D,), got shape {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ObservationError(f"{key}: state has NaN or inf values")
-    return array.astype(np.float32)
+    # Checked after the cast: a finite float64 beyond float32's range (1e300) becomes inf.
+    with np.errstate(over="ignore", invalid="ignore"):  # refused below, not warned about
+        vector = array.astype(np.float32)
+    if not np.all(np.isfinite(vector)):
+        bad = array[~np.isfinite(vector)][0]
+        raise ObservationError(
+            f"{key}: state has NaN or inf values (or values beyond float32's ±3.4e38), e.g. {bad}"
+        )
+    return vector
 
 
 def to_prompt(key: str, value) -> str:
@@ -244,7 +273,21 @@ def _generic_entries(obs: Mapping) -> tuple[dict, dict, list[str]]:
             f"image: expected a dict camera → image array, got {_describe(images)}"
         )
     depth = obs.get("depth")
+    _check_camera_keys("image", images)
+    for key in ("image_mask", "depth"):
+        if isinstance(obs.get(key), Mapping):
+            _check_camera_keys(key, obs[key])
     return dict(images), depth, ["image", "image_mask", "state", "depth"]
+
+
+def _check_camera_keys(key: str, entries: Mapping) -> None:
+    """Camera names are strings (a ``bytes`` name would match no camera and break the sorting of
+    the error that says so)."""
+    bad = [camera for camera in entries if not isinstance(camera, str)]
+    if bad:
+        raise ObservationError(
+            f"{key}: camera names must be strings, got {bad[0]!r} (a {type(bad[0]).__name__})"
+        )
 
 
 def _check_generic_cameras(spec: ObservationSpec, images: dict, obs: Mapping) -> None:
@@ -340,6 +383,7 @@ def parse_observation(obs, spec: ObservationSpec) -> Request:
     boxes = {}
     for camera, (key, value) in images_by_camera.items():
         image = to_uint8_image(key, value)
+        check_resizable(key, image.shape, size)
         boxes[camera] = (key, image.shape[:2], pad_box(*image.shape[:2], size))
         images[camera] = resize_with_pad(image, size)
 
@@ -376,7 +420,13 @@ def parse_observation(obs, spec: ObservationSpec) -> Request:
                 f"{state_name}: expected shape ({dims},) (the checkpoint's state norm stats), got "
                 f"{state.shape}"
             )
-        state = np.asarray(normalize(state, spec.state_stats), np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # refused below
+            state = np.asarray(normalize(state, spec.state_stats), np.float32)
+        if not np.all(np.isfinite(state)):  # a huge finite state over a narrow quantile range
+            raise ObservationError(
+                f"{state_name}: the state is not finite once normalised with the checkpoint's "
+                f"norm stats (values far outside its q01..q99 range?)"
+            )
     elif state.shape[0] > policy.model.action_dim:
         raise ObservationError(
             f"{state_name}: expected at most {policy.model.action_dim} dims, got {state.shape}"
