@@ -423,7 +423,9 @@ class ServedPolicy:
           openpi's reply dict: ``actions [H, action_dim]`` float32, ``policy_timing`` (``infer_ms``:
           encode + compress + model), and ``compression``: ``image_tokens`` (what the language
           model ran on), ``image_tokens_full`` (N), ``rho`` (their ratio), ``bucket``,
-          ``compressor``, ``episode``, ``call``, ``device`` (where the robot runs), per-stage ms
+          ``compressor``, ``episode`` and ``call`` (both counted from 0: the first call of a
+          connection is episode 0, call 0; a ``reset`` call is call 0 of the next episode; the
+          pair keys this call's noise), ``device`` (where the robot runs), per-stage ms
           (and ``batch``, the robots in its batch, from `infer_batch`), and ``ignored_keys`` when
           the observation had keys nothing read.
 
@@ -496,11 +498,13 @@ class ServedPolicy:
             actions = np.asarray(unnormalize(actions, self.norm_stats["actions"]), np.float32)
         actions = np.ascontiguousarray(actions[:, : self.spec.action_dim])
         used = int(used)
+        # Read before the update: without a reset ``current`` is ``session`` itself.
+        episode, call = current.episode, current.call
         session.compressor = compressor_state
         session.attention = attention
         session.chunk = actions
-        session.episode = current.episode
-        session.call = current.call + 1
+        session.episode = episode
+        session.call = call + 1
         session.calls = current.calls + 1
         compression = {
             "compressor": self.compressor.name,
@@ -509,8 +513,8 @@ class ServedPolicy:
             "rho": used / self.num_tokens,
             "compressor_tokens": count,
             "bucket": bucket,
-            "episode": current.episode,
-            "call": current.call,
+            "episode": episode,
+            "call": call,
             "device": str(current.device),
             **stages,
         }
