@@ -84,6 +84,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="run up to B waiting robots' calls of a device as one batch (default 1: one at a time)",
     )
     parser.add_argument(
+        "--max-message-mb",
+        type=float,
+        default=None,
+        help="largest message a client may send, in MiB (default: sized for the largest "
+        "observation the config reads, every camera at 1024x1024 float32; docs/serving.md); "
+        "a larger one closes that connection with 1009",
+    )
+    parser.add_argument(
+        "--max-connections",
+        type=int,
+        default=32,
+        help="robots connected at once (default 32); a connection past them is closed with 1013",
+    )
+    parser.add_argument(
         "--buckets",
         default=None,
         help="comma-separated image-token capacities (default: 1/2, 5/8, 3/4, 7/8 and all of N)",
@@ -130,7 +144,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("WARNING: no --checkpoint: serving RANDOM WEIGHTS", flush=True)
     warm = policy.warmup(args.warmup)
     print(f"warmup ({args.warmup}): {warm['seconds']:.1f} s, buckets {warm['buckets']}", flush=True)
-    server = PolicyServer(policy, args.host, args.port, args.api_key)
+    max_bytes = None if args.max_message_mb is None else int(args.max_message_mb * 2**20)
+    try:
+        server = PolicyServer(
+            policy,
+            args.host,
+            args.port,
+            args.api_key,
+            max_message_bytes=max_bytes,
+            max_connections=args.max_connections,
+        )
+    except ValueError as error:
+        raise SystemExit(f"depthcache-jax serve: {error}") from error
+    print(
+        f"limits: messages up to {server.max_message_bytes / 2**20:.1f} MiB, "
+        f"{server.max_connections} robots at once",
+        flush=True,
+    )
     server.start()
     print(f"serving on ws://{args.host}:{server.port}", flush=True)
     try:

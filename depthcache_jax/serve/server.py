@@ -3,8 +3,8 @@
 The protocol, as openpi's ``WebsocketPolicyServer`` speaks it and ``openpi-client``'s
 ``WebsocketClientPolicy`` expects it:
 
-* websockets without compression and without a message size limit; ``GET /healthz`` answers
-  ``200 OK`` (no handshake, no key needed);
+* websockets without compression; ``GET /healthz`` answers ``200 OK`` (no handshake, no key
+  needed);
 * on connect the server sends the packed metadata dict (`msgpack_numpy`);
 * then per message: a packed observation dict in, a packed action dict out, with
   ``server_timing = {"infer_ms": ..., "prev_total_ms": ...}`` (the latter from the second reply
@@ -14,8 +14,19 @@ The protocol, as openpi's ``WebsocketPolicyServer`` speaks it and ``openpi-clien
   (internal error). Other connections and the server carry on.
 
 Added here: when started with an API key, the handshake needs the header
-``Authorization: Api-Key <key>`` (what ``WebsocketClientPolicy(api_key=...)`` sends); otherwise
-it is refused with HTTP 401. Each connection is one robot with its own `Session`, placed on the
+``Authorization: Api-Key <key>`` (what ``WebsocketClientPolicy(api_key=...)`` sends), once;
+otherwise it is refused with HTTP 401 (400 when the header comes more than once). Limits, so that
+one peer cannot take the server from the others (openpi sets none; ``docs/serving.md``):
+
+* a message larger than ``max_message_bytes`` (default `default_max_message_bytes`, sized for
+  the largest observation the config reads) closes that connection with code 1009 (message too
+  big) and websockets' reason ``frame with N bytes exceeds limit of M bytes``, before the payload
+  is read;
+* past ``max_connections`` robots at once, a new connection is closed right after its handshake
+  with code 1013 (try again later) and a reason that says so; robots connected keep being served;
+* arrays: only the dtypes, shapes and sizes `msgpack_numpy` accepts.
+
+Each connection is one robot with its own `Session`, placed on the
 policy's device with the fewest connected robots. Each device has one worker thread
 that runs its robots' model calls, so the event loop stays free for handshakes, health checks and
 I/O meanwhile, and robots on different devices run at once. On one device the calls run one at a
@@ -48,6 +59,25 @@ from depthcache_jax.serve.policy import ServedPolicy
 logger = logging.getLogger(__name__)
 
 CLOSE_REASON = "Internal server error. Traceback included in previous frame."
+
+#: Robots served at once unless ``--max-connections`` says otherwise.
+DEFAULT_MAX_CONNECTIONS = 32
+#: The longest image side the default message size limit is sized for.
+MAX_IMAGE_SIDE = 1024
+
+
+def default_max_message_bytes(policy: ServedPolicy, max_side: int = MAX_IMAGE_SIDE) -> int:
+    """The default largest message: the biggest observation ``policy``'s config reads.
+
+    That is every camera it serves plus openpi's padding camera (the generic layout may send one
+    with ``image_mask`` False) as float32 images (openpi accepts float images in [0, 1], 12 bytes
+    a pixel) of ``max_side × max_side`` pixels, a float32 depth map of that size when the
+    compressor reads depth, and 1 MiB for the state, the prompt and msgpack's framing. For the
+    two-camera configs with DepthCache, 41 MiB; a uint8 camera stream fits up to about 2048².
+    """
+    cameras = len(policy.spec.model.cameras) + 1
+    depth = 4 if policy.observation_spec.needs_depth else 0
+    return (cameras * 3 * 4 + depth) * max_side**2 + 2**20
 
 
 class DeviceWorker:
@@ -125,7 +155,8 @@ class DeviceWorker:
 
 
 def decode_observation(message) -> dict:
-    """A received frame → observation dict (`ObservationError` for text frames and non-dicts)."""
+    """A received frame → observation dict (`ObservationError` for text frames, bytes that are not
+    msgpack, arrays `msgpack_numpy` refuses and non-dicts)."""
     if isinstance(message, str):
         raise ObservationError(
             "observation: expected a binary msgpack frame (openpi-client's msgpack_numpy), got a "
@@ -133,6 +164,8 @@ def decode_observation(message) -> dict:
         )
     try:
         obs = msgpack_numpy.unpackb(message)
+    except msgpack_numpy.DecodeError as error:  # an array the decoder refuses: names its key
+        raise ObservationError(f"observation: {error}") from error
     except Exception as error:  # msgpack raises several types for malformed input
         raise ObservationError(f"observation: not a msgpack message ({error})") from error
     if not isinstance(obs, dict):
@@ -149,6 +182,9 @@ class PolicyServer:
         another machine, together with ``api_key``).
       port: TCP port (openpi's 8000; 0 picks a free one, see `port` once started).
       api_key: when set, handshakes without ``Authorization: Api-Key <api_key>`` get HTTP 401.
+      max_message_bytes: the largest message a client may send (websockets' ``max_size``);
+        default `default_max_message_bytes` of ``policy``.
+      max_connections: robots connected at once; a connection past them is closed with 1013.
     """
 
     def __init__(
@@ -157,11 +193,26 @@ class PolicyServer:
         host: str = "127.0.0.1",
         port: int = 8000,
         api_key: str | None = None,
+        *,
+        max_message_bytes: int | None = None,
+        max_connections: int = DEFAULT_MAX_CONNECTIONS,
     ):
+        if max_message_bytes is None:
+            max_message_bytes = default_max_message_bytes(policy)
+        if int(max_message_bytes) < 1:
+            raise ValueError(
+                f"max_message_bytes (--max-message-mb): need at least 1 byte, got {max_message_bytes}"
+            )
+        if int(max_connections) < 1:
+            raise ValueError(
+                f"max_connections (--max-connections): need at least 1, got {max_connections}"
+            )
         self.policy = policy
         self.host = host
         self.requested_port = port
         self.api_key = api_key or None
+        self.max_message_bytes = int(max_message_bytes)
+        self.max_connections = int(max_connections)
         self.port: int | None = None
         self._metadata = msgpack_numpy.packb(policy.metadata())
         self._workers = {device: DeviceWorker(policy, device) for device in policy.devices}
@@ -178,7 +229,17 @@ class PolicyServer:
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         if self.api_key is not None:
-            header = request.headers.get("Authorization", "")
+            headers = request.headers.get_all("Authorization")
+            if len(headers) > 1:  # which copy would count? refuse rather than guess
+                logger.warning(
+                    "refused %s: %d Authorization headers", connection.remote_address, len(headers)
+                )
+                return connection.respond(
+                    http.HTTPStatus.BAD_REQUEST,
+                    f"Bad Request: {len(headers)} Authorization headers; send "
+                    "'Authorization: Api-Key <key>' once\n",
+                )
+            header = headers[0] if headers else ""
             if not hmac.compare_digest(header.encode(), f"Api-Key {self.api_key}".encode()):
                 logger.warning("refused %s: missing or wrong API key", connection.remote_address)
                 return connection.respond(
@@ -188,6 +249,19 @@ class PolicyServer:
         return None
 
     async def _handler(self, websocket) -> None:
+        # Counted here, with no await before the increment, so the limit is exact.
+        if self._connected.total() >= self.max_connections:
+            logger.warning(
+                "refused %s: %d robots connected (--max-connections)",
+                websocket.remote_address,
+                self._connected.total(),
+            )
+            await websocket.close(
+                websockets.frames.CloseCode.TRY_AGAIN_LATER,
+                f"server full: {self.max_connections} robots connected (its --max-connections); "
+                "try again later",
+            )
+            return
         # A new robot goes to the device with the fewest connected robots (the first on a tie).
         device = min(self.policy.devices, key=lambda d: self._connected[d])
         self._connected[device] += 1
@@ -216,8 +290,11 @@ class PolicyServer:
                     reply["server_timing"]["prev_total_ms"] = prev_total * 1e3
                 await websocket.send(msgpack_numpy.packb(reply))
                 prev_total = time.monotonic() - start
-            except websockets.ConnectionClosed:
-                logger.info("connection from %s closed", peer)
+            except websockets.ConnectionClosed as closed:
+                if closed.sent is not None and closed.sent.code == 1009:  # over max_size
+                    logger.warning("connection from %s closed: %s", peer, closed.sent.reason)
+                else:
+                    logger.info("connection from %s closed", peer)
                 break
             except Exception:
                 text = traceback.format_exc()
@@ -238,7 +315,7 @@ class PolicyServer:
             self.host,
             self.requested_port,
             compression=None,
-            max_size=None,
+            max_size=self.max_message_bytes,
             process_request=self._process_request,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]
