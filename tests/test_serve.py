@@ -8,8 +8,9 @@ import pytest
 from serve_helpers import norm_stats, random_params, tiny_checkpoint, tiny_policy
 
 from depthcache_jax import deploy, models, serve
+from depthcache_jax.models import fast
 from depthcache_jax.models.normalize import normalize, save_norm_stats, unnormalize
-from depthcache_jax.serve import msgpack_numpy
+from depthcache_jax.serve import msgpack_numpy, server
 from depthcache_jax.serve import policy as served
 from depthcache_jax.serve.observation import (
     ObservationError,
@@ -47,6 +48,74 @@ def test_msgpack_roundtrip(dtype):
 def test_msgpack_refuses_object_arrays():
     with pytest.raises(ValueError, match="unsupported dtype object"):
         msgpack_numpy.packb(np.array([{}], dtype=object))
+
+
+def _wire_array(dtype="<f4", data=b"\0" * 24, shape=(2, 3)):
+    return {b"__ndarray__": True, b"dtype": dtype, b"data": data, b"shape": list(shape)}
+
+
+# The first one crashed the server (SIGSEGV) once `to_prompt` called `.item()` on it: an object
+# dtype turns the peer's bytes into pointers. The decoder must refuse it before it is an array.
+@pytest.mark.parametrize(
+    "value, match",
+    [
+        (_wire_array("|O", b"AAAAAAAA", ()), r"prompt: dtype: expected one of bool, .* got '\|O'"),
+        ({b"__npgeneric__": True, b"dtype": "|O", b"data": 7}, r"prompt: dtype: .* got '\|O'"),
+        (_wire_array("<c8", b"\0" * 48), r"prompt: dtype: .*got '<c8' \(complex64\)"),
+        (_wire_array("|V4"), r"prompt: dtype: .*got '\|V4'"),
+        (_wire_array("<U1"), r"prompt: dtype: .*got '<U1'"),
+        (_wire_array("<M8[s]"), r"prompt: dtype: expected a NumPy dtype string .* got '<M8\[s\]'"),
+        (_wire_array("<f3"), r"prompt: dtype: '<f3' is not a NumPy dtype"),
+        (_wire_array("<f16", b"\0" * 96), r"prompt: dtype: expected one of .* got '<f16'"),
+        (_wire_array(7), r"prompt: dtype: expected a NumPy dtype string .* got 7"),
+        (_wire_array(data=b"\0" * 23), r"prompt: data: expected 24 bytes \(shape \(2, 3\).* got 23"),
+        (_wire_array(data=b"\0" * 25), r"prompt: data: expected 24 bytes .* got 25"),
+        (_wire_array(data="text"), r"prompt: data: expected bytes, got a str"),
+        (_wire_array(shape=(-2, -3)), r"prompt: shape: expected a list of non-negative ints"),
+        (_wire_array(shape=(2**40, 2**40)), r"prompt: shape: expected at most 134217728 elements"),
+        (_wire_array(data=b"", shape=(0, 2**62)), r"prompt: shape: expected at most 134217728"),
+        (_wire_array(data=b"\0" * 4, shape=(1,) * 9), r"prompt: shape: expected at most 8 axes"),
+        (_wire_array(shape=(True, 6)), r"prompt: shape: expected a list of non-negative ints"),
+        ({b"__ndarray__": True}, r"prompt: dtype: expected a NumPy dtype string .* got None"),
+        ({b"__npgeneric__": True, b"dtype": "<i1", b"data": 300}, "300 is out of range for int8"),
+        ({b"__npgeneric__": True, b"dtype": "<f4", b"data": "1e3"}, "expected an int or a float"),
+    ],
+)  # fmt: skip
+def test_decoder_refuses_what_an_observation_cannot_carry(value, match):
+    message = msgpack.packb({"prompt": value, "image": {"base_0_rgb": value}})
+    with pytest.raises(msgpack_numpy.DecodeError, match=match):
+        msgpack_numpy.unpackb(message)
+    # nested: the error names the key path
+    with pytest.raises(msgpack_numpy.DecodeError, match="^image/base_0_rgb: "):
+        msgpack_numpy.unpackb(msgpack.packb({"image": {"base_0_rgb": value}}))
+    with pytest.raises(ObservationError, match="^observation: prompt: "):
+        server.decode_observation(message)
+
+
+@pytest.mark.parametrize(
+    "dtype",
+    ["|b1", "|i1", "<i2", "<i4", "<i8", "|u1", "<u2", "<u4", "<u8", "<f2", "<f4", "<f8", ">f4"],
+)
+def test_decoder_accepts_every_observation_dtype(dtype):
+    array = (np.arange(6) % 2).astype(dtype).reshape(2, 3)
+    scalar = array.reshape(-1)[1][()]
+    out = msgpack_numpy.unpackb(msgpack_numpy.packb({"a": array, "z": array[0, 0], "s": scalar}))
+    np.testing.assert_array_equal(out["a"], array)
+    assert out["a"].dtype == array.dtype and out["a"].shape == (2, 3)
+    assert out["s"] == scalar
+    # np.float64 is a Python float, which msgpack packs as such (as openpi's client does)
+    assert isinstance(scalar, float) or out["s"].dtype == scalar.dtype
+    empty = msgpack_numpy.unpackb(msgpack_numpy.packb(np.zeros((0, 3), dtype)))
+    assert empty.shape == (0, 3) and empty.dtype == np.dtype(dtype)
+
+
+def test_decoder_refuses_deep_nesting():
+    value = 1
+    for _ in range(msgpack_numpy.MAX_DEPTH + 1):
+        value = [value]
+    with pytest.raises(msgpack_numpy.DecodeError, match=r"nested more than 32 maps/lists deep"):
+        msgpack_numpy.unpackb(msgpack.packb(value))
+    assert msgpack_numpy.unpackb(msgpack.packb(value[0])) == value[0]
 
 
 # ---- images and depth ---------------------------------------------------------------------------
@@ -141,6 +210,55 @@ def test_bad_observations_name_the_key(change, match):
     change(obs)
     with pytest.raises(ObservationError, match=match):
         parse_observation(obs, _spec())
+
+
+@pytest.mark.parametrize("shape", [(1, 64, 3), (64, 1, 3)])
+def test_a_too_thin_image_names_the_key_and_the_minimum(shape):
+    obs = scene_observation(0, 0)
+    obs["observation/wrist_image"] = np.zeros(shape, np.uint8)
+    with pytest.raises(
+        ObservationError,
+        match=r"observation/wrist_image: an image of \d+×\d+ pixels is too thin for the model's "
+        r"32×32 resize-with-pad .* the short side needs at least 2 pixels",
+    ):
+        parse_observation(obs, _spec())
+    obs["observation/wrist_image"] = np.zeros(tuple(max(n, 2) for n in shape), np.uint8)
+    request = parse_observation(obs, _spec())  # 2×64: the minimum, a one-row band
+    assert request.images["left_wrist_0_rgb"].shape == (32, 32, 3)
+
+
+def test_generic_camera_names_must_be_strings():
+    libero = scene_observation(0, 0)
+    # One camera sent as bytes: sorting the names for the missing-camera error raised TypeError.
+    obs = {
+        "image": {
+            "base_0_rgb": libero["observation/image"],
+            b"left_wrist_0_rgb": libero["observation/wrist_image"],
+        },
+        "state": libero["observation/state"],
+        "prompt": "x",
+    }
+    match = r"image: camera names must be strings, got b'left_wrist_0_rgb' \(a bytes\)"
+    with pytest.raises(ObservationError, match=match):
+        parse_observation(obs, _spec())
+    obs["image"] = {"base_0_rgb": libero["observation/image"]}
+    obs["image_mask"] = {b"base_0_rgb": True}
+    with pytest.raises(ObservationError, match="image_mask: camera names must be strings"):
+        parse_observation(obs, _spec())
+
+
+@pytest.mark.parametrize("stats", [True, False])
+def test_a_state_beyond_float32_is_refused(stats):
+    obs = scene_observation(0, 0)
+    obs["observation/state"] = np.full(8, 1e300)  # finite in float64, inf in float32
+    with pytest.raises(ObservationError, match=r"observation/state: state has NaN or inf values"):
+        parse_observation(obs, _spec(stats=stats))
+    obs["observation/state"] = np.full(8, 3e38)  # finite in float32 ...
+    if stats:  # ... but not once normalised with the checkpoint's quantiles
+        with pytest.raises(ObservationError, match="not finite once normalised"):
+            parse_observation(obs, _spec(stats=stats))
+    else:
+        assert np.isfinite(parse_observation(obs, _spec(stats=stats)).state).all()
 
 
 def test_droid_keys_on_a_libero_server_say_so():
@@ -286,6 +404,72 @@ def test_tokens_go_down_and_no_call_compiles():
     assert all(np.isfinite(r["actions"]).all() for r in replies)
     assert dict(served.TRACES) == traces, "a call re-traced a jitted piece"
     assert deploy.BACKEND_COMPILES["count"] == compiles, "a call compiled after warmup"
+
+
+def test_episode_and_call_count_from_zero_across_a_reset():
+    policy = tiny_policy()
+    session = policy.new_session()
+    replies = _episode(policy, session, 0, 5, reset_at=2)
+    # 0-based, as the noise key ``fold_in(fold_in(seed, episode), call)`` counts them
+    assert [(r["compression"]["episode"], r["compression"]["call"]) for r in replies] == [
+        (0, 0),
+        (0, 1),
+        (1, 0),
+        (1, 1),
+        (1, 2),
+    ]
+    assert (session.episode, session.call, session.calls) == (1, 3, 5)  # next: call 3 of 1
+
+
+def test_a_call_runs_no_relayout_of_the_weights(monkeypatch):
+    # Start-up lays the weights out once ...
+    laid_out = []
+    real_prepare = models.prepare_params
+    monkeypatch.setattr(models, "prepare_params", lambda *a: laid_out.append(1) or real_prepare(*a))
+    spec = serve.get_spec("tiny")
+    compressor = serve.make_compressor(spec, "identity")
+    fresh = serve.ServedPolicy(spec, random_params("tiny"), compressor, serve.make_tokenizer(spec))
+    assert len(laid_out) == 1 and isinstance(fresh.params, models.RuntimeParams)
+    # ... and a call hands the jitted encoder and model that layout, on which `fast.prepare` (the
+    # relayout inside them) is the identity: it is neither traced nor run per call.
+    seen = []
+    real_encode, real_act = models.encode_images, served._act
+    monkeypatch.setattr(
+        models, "encode_images", lambda c, p, i: seen.append(("encode", p)) or real_encode(c, p, i)
+    )
+    monkeypatch.setattr(
+        served, "_act", lambda s, p, *a: seen.append(("act", p)) or real_act(s, p, *a)
+    )
+    policy = tiny_policy()
+    session = policy.new_session()
+    for t in range(2):
+        policy.infer(session, scene_observation(0, t))
+    assert [name for name, _ in seen] == ["encode", "act"] * 2 and laid_out == [1]
+    for _, params in seen:
+        assert isinstance(params, models.RuntimeParams), type(params)
+        assert fast.prepare(spec.model, params) is params
+
+
+def test_default_message_limit_fits_the_largest_observation():
+    policy = tiny_policy()
+    limit = server.default_max_message_bytes(policy)
+    assert limit == (3 * 12 + 4) * 1024**2 + 2**20  # 41 MiB: 3 float32 cameras + depth at 1024²
+    side = server.MAX_IMAGE_SIDE
+    image = np.zeros((side, side, 3), np.float32)
+    largest = {
+        "image": {"base_0_rgb": image, "left_wrist_0_rgb": image, "right_wrist_0_rgb": image},
+        "image_mask": {"right_wrist_0_rgb": False},
+        "depth": np.zeros((side, side), np.float32),
+        "state": np.zeros(8, np.float32),
+        "prompt": "x" * 1000,
+    }
+    assert len(msgpack_numpy.packb(largest)) <= limit
+    too_big = {**scene_observation(0, 0), "observation/image": np.zeros((4096, 4096, 3), np.uint8)}
+    assert len(msgpack_numpy.packb(too_big)) > limit  # the issue's 4096² image
+    baseline = serve.ServedPolicy(
+        policy.spec, policy.params, serve.make_compressor(policy.spec, "identity"), policy.tokenizer
+    )
+    assert server.default_max_message_bytes(baseline) == 3 * 12 * 1024**2 + 2**20  # no depth
 
 
 def test_interleaved_sessions_equal_separate_ones():
