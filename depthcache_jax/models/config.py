@@ -25,6 +25,12 @@ class SiglipConfig:
       num_heads: attention heads (head dim = width / num_heads; 72 for So400m).
       patch_size: square patch side in pixels (conv kernel and stride).
       image_size: square model resolution in pixels; images are resized with padding to it.
+      stem: channel widths of a convolutional stem before the patch embedding (Xiao et al. 2021,
+        "Early Convolutions Help Transformers See Better"): one 3×3 stride-2 conv + GELU per
+        entry (params ``stem_0``, ``stem_1``, ...), after which ``embedding`` is a
+        ``patch_size / 2**len(stem)`` patchify conv over the stem's channels. The token grid is
+        unchanged (``image_size / patch_size`` per side). ``()`` (openpi): ``embedding`` alone,
+        a ``patch_size`` patchify over RGB.
     """
 
     width: int = 1152
@@ -33,6 +39,12 @@ class SiglipConfig:
     num_heads: int = 16
     patch_size: int = 14
     image_size: int = 224
+    stem: tuple[int, ...] = ()
+
+    @property
+    def embed_patch(self) -> int:
+        """Kernel (= stride) of the ``embedding`` conv: the patch side left after the stem."""
+        return self.patch_size // 2 ** len(self.stem)
 
     @property
     def grid(self) -> int:
@@ -151,6 +163,11 @@ class ModelConfig:
                 f"ModelConfig {self.name!r}: image_size {self.vision.image_size} is not a multiple "
                 f"of patch_size {self.vision.patch_size}"
             )
+        if self.vision.patch_size % 2 ** len(self.vision.stem):
+            raise ValueError(
+                f"ModelConfig {self.name!r}: patch_size {self.vision.patch_size} is not a multiple "
+                f"of 2**len(stem) = {2 ** len(self.vision.stem)} (each stem conv has stride 2)"
+            )
         if self.vision.width % self.vision.num_heads:
             raise ValueError(
                 f"ModelConfig {self.name!r}: vision width {self.vision.width} is not a multiple of "
@@ -261,18 +278,47 @@ def policy_small_config(dtype: str = "float32") -> ModelConfig:
     )
 
 
+def policy_cpu_config(dtype: str = "float32") -> ModelConfig:
+    """The policy trained on the 2-core CPU (``experiments/train_policy.py --model policy_cpu``).
+
+    pi0.5's structure and two cameras (openpi's lean layout) with pi0.5's 16×16 token grid per
+    view, sized so that an update and a closed-loop call fit this CPU (measured in
+    ``experiments/results/bench_train_cpu.md``): 64² images through a two-layer convolutional
+    stem (3×3 stride-2 convs to 16 and 32 channels, then a 1×1 ``embedding`` to the width: the
+    stem learns to localise the cubes far faster from scratch than a linear patchify), one
+    SigLIP block 64 wide, and two Gemma layers per expert (prefix 64 wide, action expert 64)
+    with one head of 32 over one kv head. Horizon 10 (pi05_libero), float32 (XLA:CPU has no
+    fast bf16 matmuls).
+    """
+    return tiny_config(dtype).replace(
+        name="policy_cpu",
+        vision=SiglipConfig(
+            width=64, depth=1, mlp_dim=128, num_heads=2, patch_size=4, image_size=64, stem=(16, 32)
+        ),
+        prefix_expert=GemmaConfig(
+            width=64, depth=2, mlp_dim=256, num_heads=1, num_kv_heads=1, head_dim=32
+        ),
+        action_expert=GemmaConfig(
+            width=64, depth=2, mlp_dim=128, num_heads=1, num_kv_heads=1, head_dim=32
+        ),
+        cameras=PI05_CAMERAS[:2],
+        max_token_len=32,
+    )
+
+
 _PRESETS = {
     "pi05": pi05_config,
     "pi05_libero": lambda: pi05_config(10),
     "tiny": tiny_config,
     "policy_small": policy_small_config,
+    "policy_cpu": policy_cpu_config,
 }
 
 
 def get_config(name: str) -> ModelConfig:
     """The named preset: ``"pi05"`` (openpi's full model, horizon 50), ``"pi05_libero"``
-    (horizon 10), ``"tiny"`` (CPU-sized, same tree keys) or ``"policy_small"`` (the policy
-    trained here).
+    (horizon 10), ``"tiny"`` (CPU-sized, same tree keys), ``"policy_small"`` (the policy
+    first trained here, on a GPU) or ``"policy_cpu"`` (the policy trained on the CPU).
 
     >>> get_config("tiny").depth
     2

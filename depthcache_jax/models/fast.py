@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from depthcache_jax.models import siglip
 from depthcache_jax.models.common import (
     _key_bias,
     _take,
@@ -70,7 +71,9 @@ class RuntimeParams:
     """The model's parameters in the layout of the fast runtime (see `prepare_params`).
 
     Attributes:
-      vision: SigLIP: ``patch_kernel [p·p·3, Wv]`` f32, ``patch_bias``, ``pos_embedding [1, N, Wv]``
+      vision: SigLIP: ``stem`` (a tuple of ``kernel``/``bias`` dicts, f32, one per conv of
+        `SiglipConfig.stem`; empty for openpi), ``patch_kernel [p·p·C, Wv]`` f32 (``p`` =
+        ``embed_patch``, ``C`` = 3 or the stem's last width), ``patch_bias``, ``pos_embedding [1, N, Wv]``
         f32, ``layers`` (a tuple of per-layer dicts: ``ln0``/``ln1`` scale and bias, ``qkv [Wv, 3Wv]``
         and its bias, ``out [Wv, Wv]``, ``mlp0``/``mlp1`` kernel and bias), ``encoder_norm`` and the
         projector ``head``.
@@ -145,6 +148,10 @@ def prepare(config: ModelConfig, params: Mapping) -> RuntimeParams:
     blocks = img["Transformer"]["encoderblock"]
     patch = img["embedding"]["kernel"]  # [p, p, 3, Wv] (HWIO)
     vision = {
+        "stem": tuple(
+            {k: v.astype(jnp.float32) for k, v in img[f"stem_{i}"].items()}
+            for i in range(len(config.vision.stem))
+        ),
         "patch_kernel": patch.reshape(-1, patch.shape[-1]).astype(jnp.float32),
         "patch_bias": img["embedding"]["bias"].astype(jnp.float32),
         "pos_embedding": img["pos_embedding"].astype(jnp.float32),
@@ -277,9 +284,12 @@ def encode(config: ModelConfig, params: RuntimeParams, images: jax.Array) -> jax
     cfg = config.vision
     dtype = jnp.dtype(config.dtype)
     vision = params.vision
-    batch, patch, grid = images.shape[0], cfg.patch_size, cfg.grid
+    batch, patch, grid = images.shape[0], cfg.embed_patch, cfg.grid
+    x = images.astype(jnp.float32)
+    for layer in vision["stem"]:
+        x = siglip.stem_conv(x, layer["kernel"], layer["bias"])
     # the patch conv as a matmul over (row, col, channel)-ordered patches, in f32 as openpi
-    patches = images.astype(jnp.float32).reshape(batch, grid, patch, grid, patch, 3)
+    patches = x.reshape(batch, grid, patch, grid, patch, x.shape[-1])
     patches = patches.transpose(0, 1, 3, 2, 4, 5).reshape(batch, grid * grid, -1)
     x = patches @ vision["patch_kernel"] + vision["patch_bias"]
     x = (x + vision["pos_embedding"]).astype(dtype)

@@ -70,10 +70,38 @@ class Transformer(nn.Module):
         return nn.LayerNorm(epsilon=1e-6, name="encoder_norm", dtype=self.dtype)(x)
 
 
+def stem_conv(x: Float[Array, "b h w c"], kernel, bias) -> Float[Array, "b h2 w2 c2"]:
+    """One layer of the convolutional stem (`SiglipConfig.stem`): a 3×3 conv with stride 2 and
+    one pixel of zero padding on each side (``h2 = ceil(h / 2)``), plus bias, then tanh-GELU.
+
+    Shared by both runtimes (the stem is not openpi's; ``tests/test_models_fast.py`` checks it
+    against a NumPy convolution written out). ``kernel`` is ``[3, 3, c, c2]`` (HWIO).
+    """
+    y = jax.lax.conv_general_dilated(
+        x, kernel, (2, 2), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+    return nn.gelu(y + bias, approximate=True)
+
+
+class StemConv(nn.Module):
+    """`stem_conv` with its params (``kernel [3, 3, c, features]``, ``bias``) in float32."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features)
+        )
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return stem_conv(x, kernel, bias)
+
+
 class Siglip(nn.Module):
     """Images ``[B, S, S, 3]`` in [-1, 1] at the model resolution → tokens ``[B, N, out_width]``.
 
-    The patch conv and the learned position embedding run in float32 and the blocks in ``dtype``,
+    The optional conv stem (`SiglipConfig.stem`), the patch conv and the learned position
+    embedding run in float32 and the blocks in ``dtype``,
     as openpi does. ``out_width`` is the LLM width (``head`` is PaliGemma's projector).
     """
 
@@ -84,7 +112,10 @@ class Siglip(nn.Module):
     @nn.compact
     def __call__(self, images: Float[Array, "b s s 3"]) -> Float[Array, "b n d"]:
         cfg = self.config
-        patch = cfg.patch_size
+        patch = cfg.embed_patch
+        x = images.astype(jnp.float32)
+        for index, features in enumerate(cfg.stem):
+            x = StemConv(features, name=f"stem_{index}")(x)
         x = nn.Conv(
             cfg.width,
             (patch, patch),
@@ -92,7 +123,7 @@ class Siglip(nn.Module):
             padding="VALID",
             name="embedding",
             dtype=jnp.float32,
-        )(images.astype(jnp.float32))
+        )(x)
         batch, rows, cols, width = x.shape
         x = x.reshape(batch, rows * cols, width)
         posemb = self.param(
