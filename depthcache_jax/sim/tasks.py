@@ -11,8 +11,9 @@ Tasks (``make(name, ...)``):
   * ``pick_place``: put the ``target`` cube (default red) in the bin; the two other cubes distract.
   * ``stack``: put the ``top`` cube (default red) on the ``bottom`` cube (default blue).
   * ``sort``: put the three cubes in the bin one by one, in ``order`` (default red, green, blue).
-  * ``perturb``: pick_place, but the target cube is pushed 2–3 cm (random direction) once, when the
-    hand first comes within `PUSH_TRIGGER_XY` of it (the arm is approaching).
+  * ``perturb``: pick_place, but the target cube is pushed 2–3 cm (random direction) once, at the
+    fixed simulated time `PUSH_TIME_S` (the world's clock, not the policy's: a slower policy is
+    pushed at the same time, and it is still approaching then).
 
 Randomisation at reset: the three cubes take 3 distinct cells of a 3 × 3 grid on the table (cell
 pitch 13 cm, ±1.5 cm jitter, yaw uniform in ±45°), so cubes never start within 10 cm of each other;
@@ -56,8 +57,10 @@ GRID_X = np.array([-0.13, 0.0, 0.13], np.float32)
 GRID_Y = np.array([-0.27, -0.135, 0.0], np.float32)
 GRID_JITTER = 0.015
 PUSH_RANGE = (0.02, 0.03)
-#: The perturbation fires when the grasp point comes within this xy distance (m) of the target.
-PUSH_TRIGGER_XY = 0.12
+#: Simulated time (s) at which the perturbation fires: after control step ⌈PUSH_TIME_S / control_dt⌉
+#: (10 at 20 Hz), whatever the policy does. The scripted expert is then still approaching the cube
+#: on every seed and has grasped it on none (`experiments/results/perturb_timing_cpu.md`).
+PUSH_TIME_S = 0.5
 #: Aperture (m) above which the gripper counts as open (released) for the success predicates.
 OPEN_APERTURE = 0.055
 #: Tolerances of the "on top of" predicate (m).
@@ -229,12 +232,15 @@ def reset_state(scene: Scene, key: jax.Array, plan_obj, plan_dest, push) -> EnvS
     )
 
 
+def push_step(scene: Scene) -> int:
+    """The control step after which the perturbation fires (`PUSH_TIME_S` at the scene's rate)."""
+    return max(1, int(np.ceil(PUSH_TIME_S / scene.control_dt - 1e-6)))
+
+
 def _perturb(scene: Scene, state: EnvState) -> EnvState:
-    """Fire the one-off push when the hand approaches the target (a no-op once ``pushed``)."""
+    """Fire the one-off push at `PUSH_TIME_S` of simulated time (a no-op once ``pushed``)."""
     data = state.data
-    pos = cube_positions(scene, data)[state.push_obj]
-    near = jnp.linalg.norm(data.qpos[0:2] - pos[:2]) < PUSH_TRIGGER_XY
-    fire = ~state.pushed & near & (state.step >= 2)
+    fire = ~state.pushed & (state.step >= push_step(scene))
     adr = jnp.asarray(scene.cube_qpos_adr)[state.push_obj]
     vadr = jnp.asarray(scene.cube_qvel_adr)[state.push_obj]
     new_xy = jax.lax.dynamic_slice(data.qpos, (adr,), (2,)) + state.push_vec
