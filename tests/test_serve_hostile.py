@@ -1,0 +1,302 @@
+"""A hostile or buggy peer against a real server: each bad message gets a clear error on its own
+connection, the server stays up, and a valid robot on a new connection still gets its actions.
+
+The server runs in a subprocess (``python -m depthcache_jax.serve --config tiny``, one compile for
+the module), so a crash such as the SIGSEGV the 0-d object array once caused is a failing test
+that shows the server's exit code and log, not a dead test run. It is started with an API key, a
+1 MiB message limit and at most two robots at once, so the limits are reached cheaply.
+"""
+
+import collections
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import websockets
+from serve_helpers import REPO, tiny_checkpoint
+from websockets.sync.client import connect
+
+from depthcache_jax.serve import msgpack_numpy
+from depthcache_jax.serve.probe import scene_observation
+
+KEY = "hostile-test-key"
+AUTH = {"Authorization": f"Api-Key {KEY}"}
+MAX_MESSAGE_MB = 1
+MAX_CONNECTIONS = 2
+TIMEOUT = 60  # seconds for any one reply (a shared 2-core CPU)
+
+#: The message that crashed the whole server: a 0-d object array, whose "data" NumPy read as a
+#: pointer once `.item()` touched it (issue 26).
+CRASH = {b"__ndarray__": True, b"dtype": "|O", b"data": b"AAAAAAAA", b"shape": []}
+
+
+def _array(dtype, shape, data=None):
+    if data is None:
+        data = b"\0" * (int(np.prod(shape)) * np.dtype(dtype).itemsize)
+    return {b"__ndarray__": True, b"dtype": dtype, b"data": data, b"shape": list(shape)}
+
+
+class Server:
+    """The served subprocess: its port and everything it printed."""
+
+    def __init__(self):
+        self.lines: collections.deque[str] = collections.deque(maxlen=400)
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "depthcache_jax.serve", "--config", "tiny",
+             "--checkpoint", str(tiny_checkpoint()), "--port", "0", "--warmup", "first",
+             "--api-key", KEY, "--max-message-mb", str(MAX_MESSAGE_MB),
+             "--max-connections", str(MAX_CONNECTIONS)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        )  # fmt: skip
+        listening = threading.Event()
+        self.port = None
+        self.startup = ""  # what it printed until it listened
+
+        def drain():  # keeps reading, so the server never blocks on a full pipe
+            for line in self.process.stdout:
+                self.lines.append(line)
+                if line.startswith("serving on ws://"):
+                    self.startup = "".join(self.lines)
+                    self.port = int(line.rsplit(":", 1)[1])
+                    listening.set()
+            listening.set()
+
+        threading.Thread(target=drain, daemon=True).start()
+        listening.wait(240)
+        if self.port is None:
+            self.stop()
+            raise RuntimeError(f"the server did not start:\n{self.log()}")
+
+    def log(self) -> str:
+        return "".join(self.lines)[-4000:]
+
+    def check_alive(self) -> None:
+        code = self.process.poll()
+        assert code is None, f"the server died (exit code {code}):\n{self.log()}"
+
+    def stop(self) -> None:
+        self.process.terminate()
+        try:
+            self.process.wait(20)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+@pytest.fixture(scope="module")
+def _served():
+    served = Server()
+    yield served
+    served.stop()
+
+
+@pytest.fixture
+def server(_served):
+    """The module's server; a test that fails on a dead server says so, with its exit code."""
+    _served.check_alive()
+    try:
+        yield _served
+    except BaseException:
+        _served.check_alive()
+        raise
+
+
+def _connect(port, headers=AUTH):
+    return connect(
+        f"ws://127.0.0.1:{port}",
+        compression=None,
+        max_size=None,
+        additional_headers=headers,
+        open_timeout=TIMEOUT,
+        legacy=True,  # a connection object now, entered with `with` by the callers
+    )
+
+
+def _robot(port, attempts: int = 20):
+    """A connected robot past its metadata; retries while the server still counts connections
+    that just closed (the limit is 2)."""
+    for _ in range(attempts):
+        websocket = _connect(port)
+        try:
+            metadata = msgpack_numpy.unpackb(websocket.recv(timeout=TIMEOUT))
+        except websockets.ConnectionClosed as closed:
+            assert closed.rcvd is not None and closed.rcvd.code == 1013, closed
+            time.sleep(0.25)
+            continue
+        assert metadata["config"] == "tiny"
+        return websocket
+    raise AssertionError("the server stayed full")
+
+
+def _act(websocket, seed: int = 0) -> np.ndarray:
+    """One valid call (call 0 of a new episode, so it runs on the bucket warmup compiled)."""
+    websocket.send(msgpack_numpy.packb({**scene_observation(seed, 0), "reset": True}))
+    reply = msgpack_numpy.unpackb(websocket.recv(timeout=TIMEOUT))
+    assert isinstance(reply, dict), reply
+    actions = reply["actions"]
+    assert actions.shape == (10, 7) and np.isfinite(actions).all()
+    return actions
+
+
+def _valid_robot_still_served(server) -> None:
+    server.check_alive()
+    with _robot(server.port) as websocket:
+        _act(websocket)
+    server.check_alive()
+
+
+def _with(**entries) -> bytes:
+    return msgpack_numpy.packb({**scene_observation(0, 0), **entries})
+
+
+def _generic(images: dict) -> bytes:
+    libero = scene_observation(0, 0)
+    return msgpack_numpy.packb(
+        {"image": images, "state": libero["observation/state"], "prompt": "x"}
+    )
+
+
+_IMAGE = (224, 224, 3)
+_nested = 1
+for _ in range(40):
+    _nested = [_nested]
+
+HOSTILE = {
+    # the crash, as each of the keys that read a 0-d array with `.item()`
+    "crash-prompt": (_with(prompt=CRASH), "prompt: dtype: expected one of bool"),
+    "crash-carrying": (_with(carrying=CRASH), "carrying: dtype: expected one of bool"),
+    "crash-reset": (_with(reset=CRASH), "reset: dtype: expected one of bool"),
+    "crash-npgeneric": (
+        _with(reset={b"__npgeneric__": True, b"dtype": "|O", b"data": 1}),
+        "reset: dtype: expected one of bool",
+    ),
+    # wrong dtypes
+    "complex-image": (
+        _with(**{"observation/image": _array("<c8", (8, 8, 3))}),
+        "observation/image: dtype: expected one of bool, int8/16/32/64, uint8/16/32/64, "
+        "float16/32/64, got '<c8' (complex64)",
+    ),
+    "void-state": (
+        _with(**{"observation/state": _array("|V8", (8,))}),
+        "observation/state: dtype: expected one of",
+    ),
+    "unicode-prompt": (_with(prompt=_array("<U8", ())), "prompt: dtype: expected one of"),
+    "structured-depth": (
+        _with(**{"observation/depth": _array("<f4", (4,)) | {b"dtype": "[('a', '<f4')]"}}),
+        "observation/depth: dtype: expected a NumPy dtype string",
+    ),
+    "datetime-state": (
+        _with(**{"observation/state": _array("<M8", (8,))}),
+        "observation/state: dtype: expected one of",
+    ),
+    # truncated and overlong buffers
+    "truncated-image": (
+        _with(**{"observation/image": _array("|u1", _IMAGE, b"\0" * (224 * 224 * 3 - 1))}),
+        "observation/image: data: expected 150528 bytes (shape (224, 224, 3) × 1-byte uint8), "
+        "got 150527",
+    ),
+    "overlong-state": (
+        _with(**{"observation/state": _array("<f4", (8,), b"\0" * 36)}),
+        "observation/state: data: expected 32 bytes",
+    ),
+    # huge and malformed shapes
+    "huge-shape": (
+        _with(**{"observation/image": _array("|u1", (2**40, 2**40, 3), b"\0" * 16)}),
+        "observation/image: shape: expected at most 134217728 elements",
+    ),
+    "huge-empty-shape": (
+        _with(**{"observation/depth": _array("<f4", (0, 2**62), b"")}),
+        "observation/depth: shape: expected at most 134217728 elements",
+    ),
+    "negative-shape": (
+        _with(**{"observation/state": _array("<f4", (8,)) | {b"shape": [-8]}}),
+        "observation/state: shape: expected a list of non-negative ints",
+    ),
+    "many-axes": (
+        _with(**{"observation/state": _array("<f4", (1,) * 9)}),
+        "observation/state: shape: expected at most 8 axes, got 9",
+    ),
+    # not an observation at all
+    "not-msgpack": (b"\xc1\xc1\xc1", "observation: not a msgpack message"),
+    "text-frame": ("hello", "observation: expected a binary msgpack frame"),
+    "not-a-dict": (msgpack.packb([1, 2, 3]), "observation: expected a dict, got a list"),
+    "deep-nesting": (_with(extra=_nested), "nested more than 32 maps/lists deep"),
+    # the other findings of issue 26, over the wire
+    "thin-image": (
+        _with(**{"observation/image": np.zeros((1, 64, 3), np.uint8)}),
+        "observation/image: an image of 1×64 pixels is too thin for the model's 32×32 "
+        "resize-with-pad",
+    ),
+    "bytes-camera": (
+        _generic({"base_0_rgb": np.zeros(_IMAGE, np.uint8), b"left_wrist_0_rgb": b""}),
+        "image: camera names must be strings, got b'left_wrist_0_rgb'",
+    ),
+    "float32-overflow": (
+        _with(**{"observation/state": np.full(8, 1e300)}),
+        "observation/state: state has NaN or inf values",
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(HOSTILE))
+def test_a_hostile_message_gets_a_clear_error_and_spares_the_server(server, name):
+    message, expected = HOSTILE[name]
+    with _robot(server.port) as websocket:
+        websocket.send(message)
+        error = websocket.recv(timeout=TIMEOUT)  # openpi's error frame: the traceback as text
+        assert isinstance(error, str), f"{name}: expected an error text, got a reply"
+        assert expected in error, error[-2000:]
+        assert "ObservationError" in error.strip().splitlines()[-1], error[-2000:]
+        with pytest.raises(websockets.ConnectionClosed) as closed:
+            websocket.recv(timeout=TIMEOUT)
+        assert closed.value.rcvd.code == 1011  # this connection only
+    _valid_robot_still_served(server)
+
+
+def test_a_duplicated_authorization_header_is_a_400_with_a_reason(server):
+    twice = [("Authorization", f"Api-Key {KEY}")] * 2
+    with pytest.raises(websockets.InvalidStatus) as refused:
+        _connect(server.port, headers=twice)
+    assert refused.value.response.status_code == 400
+    assert b"2 Authorization headers; send 'Authorization: Api-Key <key>' once" in (
+        refused.value.response.body
+    )
+    with pytest.raises(websockets.InvalidStatus) as refused:
+        _connect(server.port, headers={"Authorization": "Api-Key wrong"})
+    assert refused.value.response.status_code == 401
+    _valid_robot_still_served(server)
+
+
+def test_a_message_over_the_limit_closes_only_its_connection(server):
+    with _robot(server.port) as other:
+        _act(other, seed=1)
+        with _robot(server.port) as big:
+            image = np.zeros((1024, 1024, 3), np.uint8)  # 3 MiB > the 1 MiB limit
+            big.send(_with(**{"observation/image": image}))
+            with pytest.raises(websockets.ConnectionClosed) as closed:
+                big.recv(timeout=TIMEOUT)
+        assert closed.value.rcvd.code == 1009  # message too big
+        assert f"exceeds limit of {MAX_MESSAGE_MB * 2**20} bytes" in closed.value.rcvd.reason
+        _act(other, seed=1)  # the other robot carries on
+    _valid_robot_still_served(server)
+
+
+def test_past_the_connection_limit_a_robot_is_told_to_come_back(server):
+    with _robot(server.port) as first, _robot(server.port) as second:
+        _act(first, seed=1)
+        _act(second, seed=2)
+        with _connect(server.port) as third:
+            with pytest.raises(websockets.ConnectionClosed) as closed:
+                third.recv(timeout=TIMEOUT)  # no metadata: closed after the handshake
+        assert closed.value.rcvd.code == 1013  # try again later
+        assert closed.value.rcvd.reason == (
+            f"server full: {MAX_CONNECTIONS} robots connected (its --max-connections); "
+            "try again later"
+        )
+        _act(first, seed=1)  # both robots still get their replies
+        _act(second, seed=2)
+    _valid_robot_still_served(server)  # a slot is free again
+    assert "limits: messages up to 1.0 MiB, 2 robots at once" in server.startup
