@@ -66,6 +66,12 @@ XY_TOL = 0.01
 #: The descent funnel: the height above the goal scales with the xy error past ``XY_TOL / 2`` over
 #: this span (m).
 FUNNEL_XY = 0.02
+#: Position error (m) at which the proportional expert's action saturates: the action is
+#: ``clip(error / span)``, so it is linear within 5 cm of the waypoint and full speed beyond.
+PROPORTIONAL_SPAN = 0.05
+#: The first expert's span: one control step's full motion (`controller.POS_SCALE`, 1.5 cm), so
+#: its actions were ±1 nearly everywhere (bang-bang) and jumped across phase boundaries.
+BANG_BANG_SPAN = controller.POS_SCALE
 
 
 def _funnel(xy_err):
@@ -157,13 +163,23 @@ def _waypoint(state: EnvState):
     return target, grip
 
 
-def expert_chunk(state: EnvState, key: jax.Array, horizon: int = 10) -> Float[Array, "H 7"]:
+def expert_chunk(
+    state: EnvState, key: jax.Array, horizon: int = 10, span: float = PROPORTIONAL_SPAN
+) -> Float[Array, "H 7"]:
     """The scripted expert's action chunk for one state (see the module docstring).
+
+    Each position action is the saturated proportional law ``clip((waypoint - set point) /
+    span, -1, 1)``, applied to the set point it predicts after the chunk's earlier actions: full
+    speed far away, slowing geometrically (a fraction ``POS_SCALE / span`` of the error per step)
+    within ``span`` of the waypoint. The labels are then a continuous function of the state
+    wherever the waypoint is, which a flow policy can fit; ``span = BANG_BANG_SPAN`` is the
+    first expert (±1 almost everywhere).
 
     Args:
       state: an `EnvState` of any task.
       key: PRNG key (unused: the expert is deterministic; kept for the policy signature).
       horizon: chunk length ``H``.
+      span: position error (m) at which an action saturates (static or traced, > 0).
 
     Returns:
       ``[H, 7]`` float32 actions in ``[-1, 1]``.
@@ -172,7 +188,7 @@ def expert_chunk(state: EnvState, key: jax.Array, horizon: int = 10) -> Float[Ar
     target, grip = _waypoint(state)
 
     def one(pos, _):
-        dpos = jnp.clip((target - pos) / controller.POS_SCALE, -1.0, 1.0)
+        dpos = jnp.clip((target - pos) / span, -1.0, 1.0)
         action = jnp.concatenate([dpos, jnp.zeros(3), grip[None]])  # roll, pitch, yaw held
         return pos + dpos * controller.POS_SCALE, action.astype(jnp.float32)
 
@@ -180,19 +196,25 @@ def expert_chunk(state: EnvState, key: jax.Array, horizon: int = 10) -> Float[Ar
     return actions
 
 
-def expert(name: str, horizon: int = 10) -> Callable[[EnvState, jax.Array], jax.Array]:
+def expert(
+    name: str, horizon: int = 10, span: float = PROPORTIONAL_SPAN
+) -> Callable[[EnvState, jax.Array], jax.Array]:
     """The scripted expert of task ``name`` as a pure ``(state, key) -> [horizon, 7]`` function.
 
     Every task uses the same closed-loop state machine (`expert_chunk`); the task's plan is read
     from the state, so the returned function works for states of that task (and in fact any task).
+    ``span`` is the saturation distance of its proportional law (`PROPORTIONAL_SPAN`, or
+    `BANG_BANG_SPAN` for the first expert).
     """
     if name not in TASK_NAMES:
         raise ValueError(f"expert: unknown task {name!r}; expected one of {TASK_NAMES}")
     if horizon < 1:
         raise ValueError(f"expert: horizon must be >= 1, got {horizon}")
+    if not span > 0:
+        raise ValueError(f"expert: span must be > 0 (metres), got {span}")
 
     def policy(state: EnvState, key: jax.Array) -> jax.Array:
-        return expert_chunk(state, key, horizon)
+        return expert_chunk(state, key, horizon, span)
 
     policy.__doc__ = f"Scripted expert for {name!r}: (state, key) -> [{horizon}, 7] actions."
     return policy
@@ -206,7 +228,9 @@ def rollout_expert(
     horizon: int = 10,
     execute: int = 5,
     key: jax.Array | None = None,
-) -> tuple[EnvState, jax.Array]:
+    span: float = PROPORTIONAL_SPAN,
+    return_actions: bool = False,
+):
     """Run the expert closed loop for ``num_steps`` control steps inside one `jax.lax.scan`.
 
     The expert is called every ``execute`` steps and the first ``execute`` actions of its chunk
@@ -219,13 +243,16 @@ def rollout_expert(
       horizon: chunk length requested from the expert.
       execute: actions executed per chunk (``<= horizon``).
       key: PRNG key passed to the expert (default: ``state.key``).
+      span: the expert's saturation distance (`expert_chunk`).
+      return_actions: also return the executed actions (static).
 
     Returns:
-      ``(final_state, success_trace)`` with ``success_trace`` ``[num_steps]`` bool after each step.
+      ``(final_state, success_trace)`` with ``success_trace`` ``[num_steps]`` bool after each step;
+      with ``return_actions``, ``(final_state, success_trace, actions [num_steps, 7])``.
     """
     if not 1 <= execute <= horizon:
         raise ValueError(f"rollout_expert: need 1 <= execute <= horizon, got {execute}, {horizon}")
-    policy = expert(task.name, horizon)
+    policy = expert(task.name, horizon, span)
     key = state.key if key is None else key
 
     def body(carry, t):
@@ -234,8 +261,8 @@ def rollout_expert(
             t % execute == 0, lambda: policy(st, jax.random.fold_in(key, t)), lambda: chunk
         )
         st = task.step(st, chunk[t % execute])
-        return (st, chunk), task.success(st)
+        return (st, chunk), (task.success(st), chunk[t % execute])
 
     init_chunk = jnp.zeros((horizon, controller.ACTION_DIM), jnp.float32)
-    (state, _), trace = jax.lax.scan(body, (state, init_chunk), jnp.arange(num_steps))
-    return state, trace
+    (state, _), (trace, actions) = jax.lax.scan(body, (state, init_chunk), jnp.arange(num_steps))
+    return (state, trace, actions) if return_actions else (state, trace)
