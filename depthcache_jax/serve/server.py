@@ -73,7 +73,8 @@ def default_max_message_bytes(policy: ServedPolicy, max_side: int = MAX_IMAGE_SI
     with ``image_mask`` False) as float32 images (openpi accepts float images in [0, 1], 12 bytes
     a pixel) of ``max_side × max_side`` pixels, a float32 depth map of that size when the
     compressor reads depth, and 1 MiB for the state, the prompt and msgpack's framing. For the
-    two-camera configs with DepthCache, 41 MiB; a uint8 camera stream fits up to about 2048².
+    two-camera configs with DepthCache, 41 MiB (two uint8 cameras with float32 depth fit up to
+    2048² each); with a baseline, 37 MiB. A 4096² uint8 image alone (48 MiB) does not fit.
     """
     cameras = len(policy.spec.model.cameras) + 1
     depth = 4 if policy.observation_spec.needs_depth else 0
