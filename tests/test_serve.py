@@ -472,6 +472,26 @@ def test_default_message_limit_fits_the_largest_observation():
     assert server.default_max_message_bytes(baseline) == 3 * 12 * 1024**2 + 2**20  # no depth
 
 
+def test_server_limits_come_from_the_flags_and_are_checked():
+    from depthcache_jax.serve import cli as serve_cli
+
+    args = serve_cli.build_parser().parse_args([])
+    assert args.max_message_mb is None and args.max_connections == server.DEFAULT_MAX_CONNECTIONS
+    args = serve_cli.build_parser().parse_args(
+        ["--max-message-mb", "2.5", "--max-connections", "3"]
+    )
+    assert (args.max_message_mb, args.max_connections) == (2.5, 3)
+    policy = tiny_policy()
+    default = server.PolicyServer(policy, port=0)
+    assert default.max_message_bytes == server.default_max_message_bytes(policy)
+    assert default.max_connections == 32
+    default.stop()  # its device worker threads
+    with pytest.raises(ValueError, match=r"max_message_bytes \(--max-message-mb\): need at least"):
+        server.PolicyServer(policy, port=0, max_message_bytes=0)
+    with pytest.raises(ValueError, match=r"max_connections \(--max-connections\): need at least 1"):
+        server.PolicyServer(policy, port=0, max_connections=0)
+
+
 def test_interleaved_sessions_equal_separate_ones():
     policy = tiny_policy()
     alone = [_episode(policy, policy.new_session(), seed, 7) for seed in (1, 2)]
