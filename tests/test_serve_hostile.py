@@ -8,6 +8,7 @@ that shows the server's exit code and log, not a dead test run. It is started wi
 """
 
 import collections
+import socket
 import subprocess
 import sys
 import threading
@@ -267,6 +268,35 @@ def test_a_duplicated_authorization_header_is_a_400_with_a_reason(server):
     with pytest.raises(websockets.InvalidStatus) as refused:
         _connect(server.port, headers={"Authorization": "Api-Key wrong"})
     assert refused.value.response.status_code == 401
+    _valid_robot_still_served(server)
+
+
+@pytest.mark.parametrize(
+    "header, reason",
+    [
+        ("Authorization", "2 Authorization headers; send 'Authorization: Api-Key <key>' once"),
+        ("Sec-WebSocket-Key", "invalid Sec-WebSocket-Key header: multiple values"),
+        ("Sec-WebSocket-Version", "invalid Sec-WebSocket-Version header: multiple values"),
+    ],
+)
+def test_a_duplicated_handshake_header_is_a_400(server, header, reason):
+    headers = {
+        "Host": f"127.0.0.1:{server.port}",
+        "Upgrade": "websocket",
+        "Connection": "Upgrade",
+        "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+        "Sec-WebSocket-Version": "13",
+        **AUTH,
+    }
+    lines = ["GET / HTTP/1.1", *(f"{k}: {v}" for k, v in headers.items())]
+    lines.append(f"{header}: {headers[header]}")  # the same header again, same value
+    with socket.create_connection(("127.0.0.1", server.port), timeout=TIMEOUT) as raw:
+        raw.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+        response = b""
+        while chunk := raw.recv(65536):
+            response += chunk
+    assert response.startswith(b"HTTP/1.1 400 "), response[:200]
+    assert reason.encode() in response, response
     _valid_robot_still_served(server)
 
 
