@@ -667,6 +667,10 @@ def main(argv=None) -> None:
     parser.add_argument("--only", action="append", help="modules to run (default: all)")
     parser.add_argument("--timeout", type=float, default=420.0, help="seconds per edit")
     parser.add_argument("--no-baseline", action="store_true", help="skip the unedited run")
+    parser.add_argument(
+        "--per-module", type=int, default=None, help="only the first N edits of each"
+    )
+    parser.add_argument("--skip", action="append", default=[], help="notes of edits already run")
     args = parser.parse_args(argv)
     commit = _git("rev-parse", args.commit).strip()
     modules = args.only or list(TESTS)
@@ -690,7 +694,8 @@ def main(argv=None) -> None:
                     print(f"[{module}] baseline: {status} ({seconds:.0f} s) {detail}", flush=True)
                     if status != "survived":
                         raise SystemExit(f"{module}: the unedited tests do not pass: {detail}")
-                for edit in (e for e in EDITS if e.module == module):
+                edits = [e for e in EDITS if e.module == module and e.note not in args.skip]
+                for edit in edits[: args.per_module]:
                     path = copy / edit.path
                     original = path.read_text()
                     if original.count(edit.old) != 1:
