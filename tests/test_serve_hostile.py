@@ -96,13 +96,12 @@ def _served():
 
 @pytest.fixture
 def server(_served):
-    """The module's server; a test that fails on a dead server says so, with its exit code."""
+    """The module's server, alive before and after each test: a test that kills it gets an error
+    at teardown with the exit code and the server's log, next to its own failure."""
     _served.check_alive()
-    try:
-        yield _served
-    except BaseException:
-        _served.check_alive()
-        raise
+    yield _served
+    time.sleep(0.05)  # a crash a reply raced ahead of
+    _served.check_alive()
 
 
 def _connect(port, headers=AUTH):
