@@ -219,7 +219,8 @@ def to_vector(key: str, value) -> np.ndarray:
 
 
 def to_prompt(key: str, value) -> str:
-    """``str``, utf-8 ``bytes`` or a 0-d string array → ``str``."""
+    """``str``, utf-8 ``bytes`` or a 0-d string array → ``str`` (string arrays only in process:
+    the wire decoder, `msgpack_numpy`, refuses them)."""
     if isinstance(value, np.ndarray) and value.ndim == 0:
         value = value.item()
     if isinstance(value, bytes):
