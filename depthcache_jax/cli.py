@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated registry names (compressors.names())",
     )
     loop.add_argument(
-        "--model", default="policy_small", choices=("policy_small", "tiny"), help="policy config"
+        "--model", default="policy_small", choices=("policy_cpu", "policy_small", "tiny"), help="policy config"
     )
     loop.add_argument(
         "--checkpoint",
@@ -389,8 +389,8 @@ def _policy(args):
 
     from depthcache_jax import models
 
-    if args.model == "policy_small":
-        model = models.get_config("policy_small")
+    if args.model in ("policy_cpu", "policy_small"):
+        model = models.get_config(args.model)
     else:
         from depthcache_jax.models.config import tiny_config
 

@@ -49,7 +49,7 @@ from flax import struct
 
 from depthcache_jax import models, sim
 from depthcache_jax.sim import tasks as sim_tasks
-from depthcache_jax.sim.experts import expert_chunk
+from depthcache_jax.sim.experts import PROPORTIONAL_SPAN, expert_chunk
 from depthcache_jax.sim.scene import CUBE_HALF
 
 #: Sim camera → model camera, in observation order (as `depthcache_jax.rollout.CAMERA_MAP`).
@@ -243,12 +243,15 @@ def policy_chunk(model, params, text_tokens, text_mask, rgb: tuple, key) -> jax.
     return actions[0, :, :SIM_ACTION_DIM].astype(jnp.float32)
 
 
-def make_collector(bank: TaskBank, model, *, execute: int, num_calls: int):
+def make_collector(
+    bank: TaskBank, model, *, execute: int, num_calls: int, span: float = PROPORTIONAL_SPAN
+):
     """A jitted collector ``(params, task_ids [B], keys [B], beta, action_noise) -> (Samples, stats)``.
 
     Runs ``num_calls`` model calls per environment (see the module docstring). ``Samples`` and
     `EpisodeStats` come with leading ``[num_calls, B]`` axes. ``beta`` and ``action_noise`` are
-    traced, so every round of a DAgger schedule reuses one compile.
+    traced, so every round of a DAgger schedule reuses one compile. ``span`` is the expert's
+    saturation distance (`sim.experts.expert_chunk`: the proportional expert by default).
     """
     horizon = model.action_horizon
     if not 1 <= execute <= horizon:
@@ -270,7 +273,7 @@ def make_collector(bank: TaskBank, model, *, execute: int, num_calls: int):
             mix_key, noise_key, sample_key = jax.random.split(call_key, 3)
             obs = template.observe(env)
             targets = scene_targets(template.scene, env)
-            label = expert_chunk(env, sample_key, horizon)
+            label = expert_chunk(env, sample_key, horizon, span)
             own = policy_chunk(model, params, text_tokens, text_mask, obs.rgb, sample_key)
             use_expert = jax.random.uniform(mix_key) < beta
             executed = jnp.where(use_expert, label, own)

@@ -88,7 +88,9 @@ def bench_runtime(model, data, text, *, batch: int, steps: int, shift: int, seed
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="policy_small", choices=("policy_small", "tiny"))
+    parser.add_argument(
+        "--model", default="policy_small", choices=("policy_cpu", "policy_small", "tiny")
+    )
     parser.add_argument("--dtype", default="bfloat16")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--steps", type=int, default=20, help="timed steps after the first call")

@@ -4,9 +4,12 @@ A closed-loop success rate needs thousands of updates on a GPU; this asks a chea
 first: after a few hundred updates on one fixed set of expert samples, how well do the sampled
 chunks agree with the expert's on *held-out* states of the same task? Every variant starts from
 the same parameters, sees the same batches, noise and flow-matching times, and differs only in
-the auxiliary-loss weight (``--aux-weights``; 0 is the plain flow-matching policy) and the
+the auxiliary-loss weight (``--aux-weights``; 0 is the plain flow-matching policy), the
 weight of the zero-padded action dims 7..31 in the flow loss (``--pad-weights``; 1 is openpi's
-plain mean).
+plain mean), the expert whose labels it learns (``--experts``: the proportional law or the first,
+bang-bang one, on the same seeds and drift) and the image stem (``--stems``: the config's
+convolutional stem, or ``linear``: openpi's single patchify conv). Variants are the product of
+the experts, the stems and the loss weights.
 
 Measured on the held-out states, from the EMA parameters (what `train_policy` saves):
   * ``approach_cos``: cosine between the policy's and the expert's xy motion (mean of the first
@@ -21,9 +24,11 @@ Data: ``--train-envs + --heldout-envs`` environments of ``--task`` run the exper
 drift on 30 % of the calls, as training round 0 does) for ``--calls`` calls each; the first
 ``--train-envs`` environments are the training set, the others (other seeds) the held-out set.
 
-Run (CPU, about 20 minutes per variant on 2 shared cores)::
+Run (CPU, about 20 minutes per variant of policy_small on 2 shared cores)::
 
     python experiments/probe_fit.py --steps 300 --aux-weights 0,0.3
+    python experiments/probe_fit.py --model policy_cpu --aux-weights 0 --batch 32 \
+        --experts proportional,bang_bang --stems conv,linear
 
 Writes ``experiments/results/probe_fit_<device>.{md,json}``.
 """
@@ -31,6 +36,8 @@ Writes ``experiments/results/probe_fit_<device>.{md,json}``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import pathlib
 import sys
 import time
@@ -50,11 +57,30 @@ sys.path.insert(0, str(ROOT))
 from common import device_tag, provenance, write_results  # noqa: E402
 
 from depthcache_jax import models, sim, training  # noqa: E402
+from depthcache_jax.sim.experts import BANG_BANG_SPAN, PROPORTIONAL_SPAN  # noqa: E402
 
 
-def collect(bank, model, params, envs: int, calls: int, execute: int, key) -> training.Samples:
+def image_stem(model, stem: str):
+    """``model`` with its convolutional stem (``"conv"``: as configured) or without it
+    (``"linear"``: openpi's single patchify conv of ``patch_size`` over RGB)."""
+    if stem == "conv":
+        return model
+    if stem == "linear":
+        return model.replace(
+            name=f"{model.name}_linear", vision=dataclasses.replace(model.vision, stem=())
+        )
+    raise SystemExit(f"--stems: {stem!r} is neither 'conv' nor 'linear'")
+
+
+#: Expert laws (`sim.experts.expert_chunk`'s saturation span) that ``--experts`` compares.
+SPANS = {"proportional": PROPORTIONAL_SPAN, "bang_bang": BANG_BANG_SPAN}
+
+
+def collect(
+    bank, model, params, envs: int, calls: int, execute: int, key, span=PROPORTIONAL_SPAN
+) -> training.Samples:
     """``[calls, envs]`` expert samples (β = 1, DART drift 0.3) of task 0, one compile."""
-    collector = training.make_collector(bank, model, execute=execute, num_calls=calls)
+    collector = training.make_collector(bank, model, execute=execute, num_calls=calls, span=span)
     ids = jnp.zeros((envs,), jnp.int32)
     samples, _ = collector(params, ids, jax.random.split(key, envs), 1.0, 0.3)
     return jax.block_until_ready(samples)
@@ -118,7 +144,15 @@ def make_agreement(model, text, execute: int, chunk_batch: int = 32):
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="pick_place")
-    parser.add_argument("--model", default="policy_small", choices=("policy_small", "tiny"))
+    parser.add_argument(
+        "--model", default="policy_small", choices=("policy_cpu", "policy_small", "tiny")
+    )
+    parser.add_argument(
+        "--experts", default="proportional", help=f"expert laws, each its own data: {list(SPANS)}"
+    )
+    parser.add_argument(
+        "--stems", default="conv", help="image stems: conv (as configured), linear (none)"
+    )
     parser.add_argument("--train-envs", type=int, default=16)
     parser.add_argument("--heldout-envs", type=int, default=8)
     parser.add_argument("--calls", type=int, default=24)
@@ -140,9 +174,14 @@ def main(argv=None) -> dict:
     count = max(len(aux_weights), len(pad_weights))
     if {len(aux_weights), len(pad_weights)} - {1, count}:
         raise SystemExit("--aux-weights and --pad-weights: one value, or one per variant")
-    variants_spec = [
+    losses_spec = [
         (aux_weights[i % len(aux_weights)], pad_weights[i % len(pad_weights)]) for i in range(count)
     ]
+    experts = [e.strip() for e in args.experts.split(",") if e.strip()]
+    if set(experts) - set(SPANS):
+        raise SystemExit(f"--experts: unknown {sorted(set(experts) - set(SPANS))}")
+    stems = [x.strip() for x in args.stems.split(",") if x.strip()]
+    variants_spec = list(itertools.product(experts, stems, losses_spec))
 
     model = models.get_config(args.model)
     if args.model == "tiny":
@@ -156,27 +195,39 @@ def main(argv=None) -> dict:
     init = training.init_policy_params(model, jax.random.fold_in(key, 0))
     start = time.perf_counter()
     envs = args.train_envs + args.heldout_envs
-    both = collect(bank, model, init, envs, args.calls, args.execute, jax.random.fold_in(key, 1))
-    # Environments (so seeds) split into training and held-out: disjoint episodes.
-    train = training.flatten(jax.tree.map(lambda x: x[:, : args.train_envs], both))
-    heldout = training.flatten(jax.tree.map(lambda x: x[:, args.train_envs :], both))
+    split = {}
+    for law in experts:  # the same seeds and drift for every expert: only the labels differ
+        both = collect(
+            bank, model, init, envs, args.calls, args.execute, jax.random.fold_in(key, 1),
+            SPANS[law],
+        )  # fmt: skip
+        # Environments (so seeds) split into training and held-out: disjoint episodes.
+        train = training.flatten(jax.tree.map(lambda x: x[:, : args.train_envs], both))
+        heldout = training.flatten(jax.tree.map(lambda x: x[:, args.train_envs :], both))
+        split[law] = (train, heldout)
     collect_s = time.perf_counter() - start
-    agreement = make_agreement(model, text, args.execute, args.eval_batch)
+    agreements = {}
     rows = train.chunk.shape[0]
-    data = training.append(training.empty_dataset(train, rows), train)
     optimizer = training.make_optimizer(args.lr, args.steps)
 
     variants = []
-    for weight, pad in variants_spec:
+    for law, stem, (weight, pad) in variants_spec:
+        train, heldout = split[law]
+        data = training.append(training.empty_dataset(train, rows), train)
+        variant_model = image_stem(model, stem)
+        if stem not in agreements:
+            agreements[stem] = make_agreement(variant_model, text, args.execute, args.eval_batch)
+        agreement = agreements[stem]
+        start_params = training.init_policy_params(variant_model, jax.random.fold_in(key, 0))
         head = training.init_aux_head(model, jax.random.fold_in(key, 3)) if weight else None
-        state = training.init_train_state(init, optimizer, head=head)
+        state = training.init_train_state(start_params, optimizer, head=head)
         curve, aux_curve, window, aux_window = [], [], [], []
         start = time.perf_counter()
-        name = f"aux {weight}, pad {pad}"
+        name = f"{law} expert, {stem} stem, aux {weight}, pad {pad}"
         for step in tqdm(range(args.steps), desc=name, mininterval=10):
             step_key = jax.random.fold_in(jax.random.fold_in(key, 4), step)
             state, loss = training.train_step(
-                model, optimizer, state, data, text, step_key,
+                variant_model, optimizer, state, data, text, step_key,
                 batch=args.batch, shift=args.shift, aux_weight=weight, pad_weight=pad,
             )  # fmt: skip
             window.append(loss)
@@ -187,10 +238,13 @@ def main(argv=None) -> dict:
                 window, aux_window = [], []
         train_s = time.perf_counter() - start
         metrics = agreement(state.ema, state.head, heldout, jax.random.fold_in(key, 5))
-        same_size = jax.tree.map(lambda x: x[: heldout.chunk.shape[0]], train)
+        held = heldout.chunk.shape[0]
+        same_size = jax.tree.map(lambda x, held=held: x[:held], train)
         train_metrics = agreement(state.ema, None, same_size, jax.random.fold_in(key, 5))
         variants.append(
             {
+                "expert": law,
+                "stem": stem,
                 "aux_weight": weight,
                 "pad_weight": pad,
                 "train_s": round(train_s, 1),
@@ -225,14 +279,16 @@ def main(argv=None) -> dict:
         f"{args.steps} updates of batch {args.batch}, lr {args.lr}, shift {args.shift} px; "
         "every variant from the same start, batches, noise and times.",
         "",
-        "| aux weight | pad weight | flow loss per 100 | approach cos (held-out / train) | grip agree "
-        "(held-out / train) | chunk MSE (held-out / train) | aux error, held-out (cm) | train s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| expert | stem | aux weight | pad weight | flow loss per 100 | approach cos (held-out / "
+        "train) | grip agree (held-out / train) | chunk MSE (held-out / train) | aux error, "
+        "held-out (cm) | train s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v in variants:
         h, t = v["heldout"], v["train"]
         lines.append(
-            f"| {v['aux_weight']} | {v['pad_weight']} | {v['loss_per_100']} | {h['approach_cos']:.3f} / "
+            f"| {v['expert']} | {v['stem']} | {v['aux_weight']} | {v['pad_weight']} | "
+            f"{v['loss_per_100']} | {h['approach_cos']:.3f} / "
             f"{t['approach_cos']:.3f} | {h['grip_agree']:.3f} / {t['grip_agree']:.3f} | "
             f"{h['chunk_mse']:.4f} / {t['chunk_mse']:.4f} | {h.get('aux_cm', float('nan')):.1f} | "
             f"{v['train_s']} |"
@@ -244,8 +300,7 @@ def main(argv=None) -> dict:
         "action's gripper sign matches; aux error: median distance of the head's hand-to-cube "
         "positions to the sim's.",
     ]
-    stem = str(pathlib.Path(args.out) / f"probe_fit_{device_tag()}")
-    write_results(stem, result, lines)
+    write_results(str(pathlib.Path(args.out) / f"probe_fit_{device_tag()}"), result, lines)
     return result
 
 

@@ -228,7 +228,9 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--tasks", default=",".join(sim.TASK_NAMES))
     parser.add_argument("--task-weights", default="1,1,2,1", help="share of envs per task")
-    parser.add_argument("--model", default="policy_small", choices=("policy_small", "tiny"))
+    parser.add_argument(
+        "--model", default="policy_small", choices=("policy_cpu", "policy_small", "tiny")
+    )
     parser.add_argument("--envs", type=int, default=256, help="environments per round")
     parser.add_argument(
         "--calls", type=int, default=96, help="model calls per env per round (>= longest episode)"
@@ -261,6 +263,11 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--archive", default=None, help="also write the checkpoint as this .tar")
     parser.add_argument("--results", default=str(ROOT / "experiments" / "results"))
+    parser.add_argument(
+        "--results-name",
+        default="train_policy",
+        help="file stem of the run's record under --results (e.g. one per CPU stint)",
+    )
     parser.add_argument(
         "--heldout-seeds",
         type=int,
@@ -381,6 +388,17 @@ def main(argv=None) -> dict:
             np.savez(out / HEAD_FILE, **jax.device_get(state.head))
         (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
         archive()
+        record_run()
+
+    def record_run():
+        """The run's record under ``--results``, rewritten with every save, so a run stopped
+        between rounds (a CPU stint's end) still leaves its table."""
+        if args.small:
+            return
+        results = pathlib.Path(args.results)
+        results.mkdir(parents=True, exist_ok=True)
+        (results / f"{args.results_name}.json").write_text(json.dumps(info, indent=2) + "\n")
+        (results / f"{args.results_name}.md").write_text(render_markdown(info))
 
     # Compiled ahead, so that the first round's collection time (the reserve every later round's
     # time share is computed from) is collection alone: run 3 counted the ~40 s compile six times
@@ -508,11 +526,7 @@ def main(argv=None) -> dict:
         info["wall_s"] = round(time.perf_counter() - start_all, 1)
         (out / "policy.json").write_text(json.dumps(info, indent=2) + "\n")
         archive()
-    results = pathlib.Path(args.results)
-    if not args.small:
-        results.mkdir(parents=True, exist_ok=True)
-        (results / "train_policy.json").write_text(json.dumps(info, indent=2) + "\n")
-        (results / "train_policy.md").write_text(render_markdown(info))
+        record_run()
     print(f"saved {out} ({steps_done} steps, {info['wall_s']} s)")
     return info
 
@@ -576,7 +590,8 @@ def render_markdown(info: dict) -> str:
         (r["round"], r["beta"], r["noise"], r["samples_total"], r["outcome"])
         for r in info["rounds"]
     ]
-    rows.append(("final", 0.0, 0.0, "", info["final_outcome"]))
+    if info.get("final_outcome"):
+        rows.append(("final", 0.0, 0.0, "", info["final_outcome"]))
     for index, beta, noise, samples, outcome in rows:
         for name, o in outcome.items():
             phases = " | ".join(str(o["phases"][p]) for p in (*training.PHASES[1:], "unfinished"))
