@@ -11,7 +11,8 @@ Presets (`get_spec`):
 |---|---|---|---|---|---|
 | ``pi05_libero`` | pi0.5, horizon 10 | LIBERO | 7 | no (openpi's pi05_libero) | PaliGemma |
 | ``pi05_droid`` | pi0.5, horizon 15 | DROID | 8 | yes | PaliGemma |
-| ``policy_small`` | the small policy trained here (96², 16×16 patches) | LIBERO | 7 | no | built-in |
+| ``policy_small`` | the small policy first trained here (96², 16×16 patches) | LIBERO | 7 | no | built-in |
+| ``policy_cpu`` | the policy trained on the CPU (64², conv stem, 16×16 patches) | LIBERO | 7 | no | built-in |
 | ``tiny`` | the CPU test model (32², 4×4 patches) | LIBERO | 7 | no | built-in |
 
 Every preset serves two cameras, openpi's lean layout: the third-person view (``base_0_rgb``, the
@@ -144,6 +145,7 @@ def _presets() -> dict[str, PolicySpec]:
         "policy_small": PolicySpec(
             "policy_small", _served("policy_small"), LIBERO, 7, False, "builtin"
         ),
+        "policy_cpu": PolicySpec("policy_cpu", _served("policy_cpu"), LIBERO, 7, False, "builtin"),
         "tiny": PolicySpec("tiny", _served("tiny"), LIBERO, 7, False, "builtin"),
     }
 
@@ -154,7 +156,8 @@ def names() -> list[str]:
 
 
 def get_spec(name: str) -> PolicySpec:
-    """The named preset (``pi05_libero``, ``pi05_droid``, ``policy_small``, ``tiny``).
+    """The named preset (``pi05_libero``, ``pi05_droid``, ``policy_small``, ``policy_cpu``,
+    ``tiny``).
 
     >>> get_spec("pi05_droid").model.action_horizon
     15
