@@ -80,7 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated registry names (compressors.names())",
     )
     loop.add_argument(
-        "--model", default="policy_small", choices=("policy_cpu", "policy_small", "tiny"), help="policy config"
+        "--model",
+        default="policy_small",
+        choices=("policy_cpu", "policy_small", "tiny"),
+        help="policy config",
     )
     loop.add_argument(
         "--checkpoint",
@@ -353,12 +356,12 @@ def default_checkpoint(model_name: str, task: str, package_dir=None):
     """
     import pathlib
 
+    from depthcache_jax.models.checkpoint import shipped_checkpoint
+
     package_dir = pathlib.Path(package_dir or pathlib.Path(__file__).resolve().parent)
-    shipped = package_dir / "checkpoints" / model_name
-    info = shipped / "policy.json"
-    if (shipped / "params").is_dir() and info.is_file():
-        if task in json.loads(info.read_text()).get("tasks", []):
-            return shipped
+    shipped = shipped_checkpoint(model_name, task, package_dir / "checkpoints")
+    if shipped is not None:
+        return shipped
     legacy = pathlib.Path(f"checkpoints/{model_name}_{task}")
     in_repo = package_dir.parent / legacy
     return legacy if legacy.is_dir() or not in_repo.is_dir() else in_repo

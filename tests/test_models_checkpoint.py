@@ -104,3 +104,18 @@ def test_init_params_matches_the_abstract_tree(tmp_path):
     assert models.count_params(params) == sum(np.size(x) for x in jax.tree.leaves(params))
     norm = params["PaliGemma"]["llm"]["layers"]["pre_attention_norm_1"]["Dense_0"]["kernel"]
     np.testing.assert_array_equal(norm, 0.0)  # openpi's zero-initialised adaptive norm
+
+
+def test_shipped_checkpoint_needs_params_and_its_run_record(tmp_path):
+    from depthcache_jax.models.checkpoint import SHIPPED_DIR, shipped_checkpoint
+
+    assert SHIPPED_DIR.name == "checkpoints" and SHIPPED_DIR.parent.name == "depthcache_jax"
+    folder = tmp_path / "policy_cpu"
+    assert shipped_checkpoint("policy_cpu", root=tmp_path) is None
+    (folder / "params").mkdir(parents=True)
+    assert shipped_checkpoint("policy_cpu", root=tmp_path) is None  # no policy.json: not a run
+    (folder / "policy.json").write_text('{"tasks": ["pick_place", "sort"]}')
+    assert shipped_checkpoint("policy_cpu", root=tmp_path) == folder
+    assert shipped_checkpoint("policy_cpu", "sort", root=tmp_path) == folder
+    assert shipped_checkpoint("policy_cpu", "stack", root=tmp_path) is None
+    assert shipped_checkpoint("policy_small", root=tmp_path) is None

@@ -165,3 +165,27 @@ def save_params(path: str | pathlib.Path, params: Mapping, *, overwrite: bool = 
 def count_params(params: Mapping) -> int:
     """Total number of parameters (3,353,433,872 for pi05)."""
     return sum(math.prod(np.shape(leaf)) for leaf in jax.tree.leaves(params))
+
+
+#: Where the package ships trained policies: ``depthcache_jax/checkpoints/<config name>``.
+SHIPPED_DIR = pathlib.Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def shipped_checkpoint(
+    model_name: str, task: str | None = None, root: str | pathlib.Path | None = None
+) -> pathlib.Path | None:
+    """The trained checkpoint the package ships for config ``model_name``, or None.
+
+    A shipped checkpoint is ``<root>/<model_name>`` (default `SHIPPED_DIR`) holding openpi's
+    ``params/`` and the training run's ``policy.json``; with ``task``, it must also list that
+    task among the ones it was trained on. The main job and the server both default to it.
+    """
+    import json
+
+    folder = pathlib.Path(root or SHIPPED_DIR) / model_name
+    info = folder / "policy.json"
+    if not ((folder / "params").is_dir() and info.is_file()):
+        return None
+    if task is not None and task not in json.loads(info.read_text()).get("tasks", []):
+        return None
+    return folder
