@@ -61,19 +61,26 @@ def collector(monkeypatch):
     monkeypatch.setattr(training, "failure_phase", lambda scene, env, p: jnp.int32(1))
     monkeypatch.setattr(training, "stage_error", lambda scene, env: jnp.zeros(3))
     monkeypatch.setattr(
-        training, "expert_chunk", lambda env, key, horizon: jnp.full((horizon, 7), EXPERT)
+        training, "expert_chunk", lambda env, key, horizon, *span: jnp.full((horizon, 7), EXPERT)
     )
     monkeypatch.setattr(
         training,
         "policy_chunk",
         lambda model, params, tokens, mask, rgb, key: jnp.full((HORIZON, 7), POLICY),
     )
-    bank = training.TaskBank(names=("fake",), tasks=(FakeTask(),), text=(((1, 2), (True, True)),))
     model = types.SimpleNamespace(action_horizon=HORIZON)
-    run = training.make_collector(bank, model, execute=EXECUTE, num_calls=CALLS)
     ids = jnp.zeros(3, jnp.int32)
     keys = jax.random.split(jax.random.key(0), 3)
-    return lambda beta, noise=0.0: run({}, ids, keys, jnp.float32(beta), jnp.float32(noise))
+    runs = {}
+
+    def collect(beta, noise=0.0, max_steps=MAX_STEPS):
+        if max_steps not in runs:
+            task = FakeTask(max_steps=max_steps)
+            bank = training.TaskBank(names=("fake",), tasks=(task,), text=(((1, 2), (True, True)),))
+            runs[max_steps] = training.make_collector(bank, model, execute=EXECUTE, num_calls=CALLS)
+        return runs[max_steps]({}, ids, keys, jnp.float32(beta), jnp.float32(noise))
+
+    return collect
 
 
 def test_labels_are_the_experts_and_episodes_last_max_steps_over_execute_calls(collector):
@@ -86,6 +93,14 @@ def test_labels_are_the_experts_and_episodes_last_max_steps_over_execute_calls(c
         np.testing.assert_array_equal(stats.done[:, 0], [False, True, False, True, False])
         np.testing.assert_array_equal(stats.episode[:, 0], [0, 0, 1, 1, 2])
         np.testing.assert_array_equal(stats.steps[:, 0], [2, 4, 2, 4, 2])
+
+
+def test_a_call_budget_that_does_not_divide_rounds_up(collector):
+    """``max_steps = 5`` with 2 actions a call: 3 calls an episode (the last one runs 2 steps)."""
+    _, stats = collector(1.0, max_steps=5)
+    np.testing.assert_array_equal(stats.done[:, 0], [False, False, True, False, False])
+    np.testing.assert_array_equal(stats.episode[:, 0], [0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(stats.steps[:, 0], [2, 4, 6, 2, 4])
 
 
 #: dims read back after each call: an xyz one (0), a rotation (3) and the grip (6)
@@ -164,6 +179,27 @@ def test_ema_is_decay_e_plus_one_minus_decay_p_with_warmup(monkeypatch):
         assert np.abs(np.asarray(state.params["w"]) - target).max() < 0.05
         if ema_decay == 0.5:
             assert np.abs(np.asarray(state.ema["w"]) - target).max() < 0.1
+
+
+def test_train_step_draws_only_filled_rows(monkeypatch):
+    drawn = []
+
+    def loss_terms(model, params, head, rgb, chunk, tokens, mask, key, targets, pad_weight):
+        drawn.extend(np.asarray(chunk)[:, 0, 0].tolist())
+        return jnp.sum(jnp.square(params["w"])), jnp.zeros(())
+
+    monkeypatch.setattr(training, "loss_terms", loss_terms)
+    data = _dataset(8)
+    chunk = jnp.arange(8.0)[:, None, None] * jnp.ones((8, HORIZON, 7))
+    data = data.replace(samples=data.samples.replace(chunk=chunk), size=jnp.int32(3))
+    optimizer = optax.sgd(0.1)
+    state = training.init_train_state({"w": jnp.ones(2)}, optimizer)
+    text = (jnp.zeros((1, 2), jnp.int32), jnp.ones((1, 2), bool))
+    for t in range(4):
+        state, _ = training.train_step.__wrapped__(
+            None, optimizer, state, data, text, jax.random.key(t), batch=16
+        )
+    assert set(drawn) == {0.0, 1.0, 2.0}  # 64 draws: every filled row, no unfilled one
 
 
 # ---- loss_terms ----------------------------------------------------------------------------------
