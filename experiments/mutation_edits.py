@@ -57,6 +57,9 @@ SH = "depthcache_jax/sharding.py"
 C = "depthcache_jax/compact.py"
 D = "depthcache_jax/deploy.py"
 T = "depthcache_jax/training.py"
+SP = "depthcache_jax/serve/policy.py"
+SO = "depthcache_jax/serve/observation.py"
+SM = "depthcache_jax/serve/msgpack_numpy.py"
 
 EDITS = [
     # ---- the fast runtime ----
@@ -619,6 +622,97 @@ EDITS = [
         "call_key = jax.random.fold_in(key, index)",
         "call keys collide with reset keys",
     ),
+    # ---- serve: per-robot state, flags, the action cut, the wire decoder ----
+    Edit(
+        "serve",
+        SP,
+        "key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), episode), call)",
+        "key = jax.random.fold_in(jax.random.key(seed), call)",
+        "noise not keyed by the episode",
+    ),
+    Edit(
+        "serve",
+        SP,
+        "key = jax.random.fold_in(jax.random.key(self.seed ^ 0x5EED), episode)",
+        "key = jax.random.key(self.seed ^ 0x5EED)",
+        "every episode's compressor from one key",
+    ),
+    Edit(
+        "serve",
+        SP,
+        "return self._episode_start(session.episode + 1, session.calls, session.device)",
+        "return self._episode_start(session.episode, session.calls, session.device)",
+        "a reset does not advance the episode",
+    ),
+    Edit(
+        "serve",
+        SP,
+        "        session.attention = attention\n",
+        "",
+        "attention not carried to the next call",
+    ),
+    Edit(
+        "serve", SP, "        session.chunk = actions\n", "", "chunk not carried to the next call"
+    ),
+    Edit(
+        "serve", SP, "session.call = call + 1", "session.call = call", "call counter not advanced"
+    ),
+    Edit(
+        "serve",
+        SP,
+        "actions = np.ascontiguousarray(actions[:, : self.spec.action_dim])",
+        "actions = np.ascontiguousarray(actions)",
+        "actions not cut to the robot's dims",
+    ),
+    Edit(
+        "serve",
+        SP,
+        'actions = np.asarray(unnormalize(actions, self.norm_stats["actions"]), np.float32)',
+        'actions = np.asarray(unnormalize(actions, self.norm_stats["state"]), np.float32)',
+        "actions unnormalised with the state's stats",
+    ),
+    Edit(
+        "serve",
+        SO,
+        'carrying = to_flag("carrying", obs["carrying"]) if "carrying" in obs else False',
+        'carrying = to_flag("carrying", obs["reset"]) if "reset" in obs else False',
+        "carrying read from the reset key",
+    ),
+    Edit(
+        "serve",
+        SO,
+        'reset = to_flag("reset", obs["reset"]) if "reset" in obs else False',
+        'reset = to_flag("reset", obs["carrying"]) if "carrying" in obs else False',
+        "reset read from the carrying key",
+    ),
+    Edit(
+        "serve",
+        SO,
+        "if isinstance(value, bool | np.bool_) or (isinstance(value, int) and value in (0, 1)):",
+        "if isinstance(value, bool | np.bool_) or isinstance(value, int):",
+        "a flag of 2 accepted",
+    ),
+    Edit(
+        "serve",
+        SM,
+        "if len(data) != expected:",
+        "if len(data) < expected:",
+        "a too-long buffer accepted",
+    ),
+    Edit(
+        "serve",
+        SM,
+        "isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape",
+        "isinstance(n, int) and not isinstance(n, bool) for n in shape",
+        "negative shapes accepted",
+    ),
+    Edit(
+        "serve",
+        SM,
+        "if dtype.itemsize not in ACCEPTED_DTYPES.get(dtype.kind, ()) or dtype.shape or dtype.fields:",
+        "if dtype.kind not in ACCEPTED_DTYPES or dtype.shape or dtype.fields:",
+        "any width of an accepted kind (float128, int128)",
+    ),
 ]
 
 #: The test files of each module, fastest first (``-x`` stops at the first failure).
@@ -635,6 +729,7 @@ TESTS = {
     "compact": ["tests/test_helpers_values.py", "tests/test_compact.py"],
     "deploy": ["tests/test_deploy.py"],
     "training": ["tests/test_training_values.py"],
+    "serve": ["tests/test_serve_state.py", "tests/test_serve_hostile.py", "tests/test_serve.py"],
 }
 
 
