@@ -1,6 +1,7 @@
 """The served policy in process: wire format, observation checks, norm stats, sessions, compiles."""
 
 import dataclasses
+import json
 
 import msgpack
 import numpy as np
@@ -566,3 +567,23 @@ def test_pi05_specs_build_their_layouts(tmp_path):
     assert compressor.views[0].depth_shape == (224, 224)
     with pytest.raises(FileNotFoundError, match="--tokenizer: PaliGemma's SentencePiece model"):
         serve.make_tokenizer(droid, tmp_path / "missing.model")
+
+
+def test_serve_defaults_to_the_shipped_checkpoint_of_its_config(tmp_path, monkeypatch):
+    import argparse
+
+    from depthcache_jax.models import checkpoint
+    from depthcache_jax.serve.cli import use_shipped
+
+    monkeypatch.setattr(checkpoint, "SHIPPED_DIR", tmp_path)
+    args = argparse.Namespace(checkpoint=None, norm_stats=None)
+    use_shipped(args, "policy_cpu")
+    assert args.checkpoint is None and args.norm_stats is None  # nothing shipped: random weights
+    (tmp_path / "policy_cpu" / "params").mkdir(parents=True)
+    info = {"tasks": ["pick_place"], "action_normalization": "identity (sim actions)"}
+    (tmp_path / "policy_cpu" / "policy.json").write_text(json.dumps(info))
+    use_shipped(args, "policy_cpu")
+    assert args.checkpoint == str(tmp_path / "policy_cpu") and args.norm_stats == "none"
+    given = argparse.Namespace(checkpoint=None, norm_stats="stats.json")
+    use_shipped(given, "policy_cpu")
+    assert given.norm_stats == "stats.json"  # an explicit --norm-stats is kept

@@ -11,6 +11,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Sequence
@@ -35,8 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--checkpoint",
         default=None,
-        help="openpi checkpoint dir (params/ and assets/<id>/norm_stats.json); "
-        "without it the model has random weights",
+        help="openpi checkpoint dir (params/ and assets/<id>/norm_stats.json); default: the "
+        "package's shipped checkpoint of the config (policy_cpu), else random weights",
     )
     parser.add_argument("--asset-id", default=None, help="assets/<id> holding the norm stats")
     parser.add_argument(
@@ -105,6 +106,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def use_shipped(args, model_name: str) -> None:
+    """Without ``--checkpoint``: serve the package's shipped checkpoint of the config, if any
+    (`models.checkpoint.shipped_checkpoint`). Its policy was trained on the sim's raw actions
+    (its ``policy.json`` says so), so without ``--norm-stats`` it is served unnormalised."""
+    from depthcache_jax.models.checkpoint import shipped_checkpoint
+
+    folder = shipped_checkpoint(model_name)
+    if folder is None:
+        return
+    args.checkpoint = str(folder)
+    info = json.loads((folder / "policy.json").read_text())
+    if args.norm_stats is None and info.get("action_normalization", "").startswith("identity"):
+        args.norm_stats = "none"
+    print(f"serving the shipped checkpoint {folder} (no --checkpoint given)", flush=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (serves until interrupted)."""
     args = build_parser().parse_args(argv)
@@ -116,6 +133,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.compressor not in compressors.names():
         raise SystemExit(f"--compressor: unknown {args.compressor!r}; known {compressors.names()}")
+    if args.checkpoint is None:
+        use_shipped(args, get_spec(args.config).model.name)
     buckets = None
     if args.buckets:
         try:
