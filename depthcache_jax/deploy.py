@@ -18,6 +18,13 @@ Reported per run (`DeployStats`): compiles per piece and bucket, the cost of rea
 the host, the padding waste Σ(bucket − count)/Σ bucket, per-call latencies, and the non-finite image
 tokens the compressor replaced (`Reduced.num_nonfinite`, read in the same transfer as the count).
 
+Latency (issue 28, `rollout`'s ``latency_mode``): a `latency.Latency` given to `run_deployment`
+works as in `rollout`. With ``measured_latency=True`` each call's wait is instead the policy time
+this call really took on this device (compressor + count read + compact + model, ms), converted
+at the sim's control rate (`latency.steps_for_ms`): the world runs while the model thinks, as on a
+robot. A call that compiled something is timed once more on the same inputs, so a compile never
+counts as latency. Wall-clock time is not reproducible bit for bit: give a number of ms for that.
+
 Example:
   >>> records, stats = run_deployment(cfg, params, text, jax.random.key(0))  # doctest: +SKIP
   >>> stats.summary()["model_compiles"]                                        # doctest: +SKIP
@@ -35,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from depthcache_jax import compressors
+from depthcache_jax import compressors, latency
 from depthcache_jax.compact import compact, make_buckets, select_bucket
 from depthcache_jax.compressors import MODEL
 from depthcache_jax.rollout import (
@@ -44,7 +51,7 @@ from depthcache_jax.rollout import (
     StepRecord,
     act,
     advance,
-    execute_chunk,
+    execute_call,
     init_loop,
     observe_frame,
 )
@@ -146,30 +153,59 @@ def act_masked(cfg: LoopConfig, params, text, reduced: Reduced, key):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _execute(cfg: LoopConfig, env, chunk):
+def _execute(cfg: LoopConfig, env, clock, previous, chunk, count, delay):
     TRACES["execute"] += 1
-    return execute_chunk(cfg, env, chunk)
+    return execute_call(cfg, env, clock, previous, chunk, count, delay)
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def _advance(
-    cfg: LoopConfig, loop, compressor_state, chunk, attention, env, success, kept, count, carrying
+    cfg: LoopConfig,
+    loop,
+    compressor_state,
+    chunk,
+    attention,
+    env,
+    success,
+    kept,
+    count,
+    carrying,
+    clock,
+    delay,
 ):
     TRACES["advance"] += 1
     return advance(
-        cfg, loop, compressor_state, chunk, attention, env, success, kept, count, carrying
+        cfg,
+        loop,
+        compressor_state,
+        chunk,
+        attention,
+        env,
+        success,
+        kept,
+        count,
+        carrying,
+        clock,
+        delay,
     )
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _init_loop(cfg: LoopConfig, key):
+def _init_loop(cfg: LoopConfig, key, lat=None):
     TRACES["init"] += 1
-    return init_loop(cfg, key)
+    return init_loop(cfg, key, lat=lat)
 
 
-def finish(cfg: LoopConfig, loop, compressor_state, chunk, attention, kept, count, carrying):
-    """Execute the first k actions in MJX, write the record, auto-reset when the episode ends."""
-    env, success = _execute(_canonical(cfg), loop.env, chunk)
+def finish(
+    cfg: LoopConfig, loop, compressor_state, chunk, attention, kept, count, carrying, delay=None
+):
+    """The call's wait and its first k actions in MJX (`rollout.execute_call`), the record, the
+    auto-reset when the episode ends. ``delay``: this call's wait in control steps (default from
+    the loop's `latency.Latency`)."""
+    delay = None if delay is None else jnp.asarray(delay, jnp.int32)
+    env, success, clock, delay = _execute(
+        _canonical(cfg), loop.env, loop.clock, loop.chunk, chunk, count, delay
+    )
     return _advance(
         _canonical(cfg, keep_compressor=True),
         loop,
@@ -181,6 +217,8 @@ def finish(cfg: LoopConfig, loop, compressor_state, chunk, attention, kept, coun
         kept,
         count,
         carrying,
+        clock,
+        delay,
     )
 
 
@@ -198,6 +236,9 @@ class DeployStats:
       traces: traces per jitted piece during the run (``TRACES`` difference).
       compiles: XLA backend compiles per call (0 once every piece and bucket is compiled).
       compile_s: seconds of backend compilation per call.
+      policy_ms: compressor + count read + model of each call (timed again without its compiles
+        where it compiled), the latency a measured run waits (``measured_latency``).
+      delays: control steps the world ran while each call's model thought (0: latency off).
     """
 
     counts: list[int] = dataclasses.field(default_factory=list)
@@ -212,6 +253,8 @@ class DeployStats:
     traces: dict[str, int] = dataclasses.field(default_factory=dict)
     compiles: list[int] = dataclasses.field(default_factory=list)
     compile_s: list[float] = dataclasses.field(default_factory=list)
+    policy_ms: list[float] = dataclasses.field(default_factory=list)
+    delays: list[int] = dataclasses.field(default_factory=list)
 
     def padding_waste(self) -> float:
         """Σ(bucket − count) / Σ bucket: the share of the model's image slots that were padding."""
@@ -243,6 +286,8 @@ class DeployStats:
             "model_ms_median": median(self.model_ms),
             "physics_ms_median": median(self.physics_ms),
             "call_ms_median": median(self.total_ms),
+            "policy_ms_median": median(self.policy_ms),
+            "delay_steps_mean": float(np.mean(self.delays)) if self.delays else float("nan"),
         }
 
 
@@ -257,8 +302,12 @@ def deploy_step(
     loop: LoopState,
     buckets: Sequence[int],
     stats: DeployStats | None = None,
+    measured_latency: bool = False,
 ) -> tuple[LoopState, StepRecord, dict]:
     """One model call of the deployment loop.
+
+    With ``measured_latency`` (a ``cfg.latency_mode`` other than ``"off"``) the call's wait is its
+    own policy time (module docstring); otherwise the loop's `latency.Latency` gives it.
 
     Returns:
       ``(next loop state, record, extras)``; ``extras`` holds this call's ``reduced``,
@@ -279,8 +328,14 @@ def deploy_step(
         act_compact(cfg, params, text, reduced, bucket, sampling_key(loop))
     )
     acted = time.perf_counter()
+    policy_ms = (acted - observed) * 1e3
+    if BACKEND_COMPILES["count"] != compiles_before["count"]:
+        policy_ms = _policy_ms(cfg, params, text, loop, frame, buckets)
+    delay = None
+    if measured_latency:
+        delay = latency.steps_for_ms(policy_ms, cfg.task.control_dt)
     loop_next, record = jax.block_until_ready(
-        finish(cfg, loop, compressor_state, chunk, attention, kept, used, carrying)
+        finish(cfg, loop, compressor_state, chunk, attention, kept, used, carrying, delay)
     )
     if stats is not None:
         stats.counts.append(count)
@@ -294,6 +349,8 @@ def deploy_step(
         stats.total_ms.append(_ms(start))
         stats.compiles.append(BACKEND_COMPILES["count"] - compiles_before["count"])
         stats.compile_s.append(BACKEND_COMPILES["seconds"] - compiles_before["seconds"])
+        stats.policy_ms.append(policy_ms)
+        stats.delays.append(int(record.delay))
     extras = {
         "reduced": reduced,
         "compressor_state": compressor_state,
@@ -302,6 +359,18 @@ def deploy_step(
         "nonfinite": nonfinite,
     }
     return loop_next, record, extras
+
+
+def _policy_ms(cfg: LoopConfig, params, text, loop: LoopState, frame, buckets) -> float:
+    """The policy time of one call without compiles: compressor, count read, compact + model
+    again on the same (now compiled) inputs (ms)."""
+    start = time.perf_counter()
+    reduced, _ = jax.block_until_ready(compress(cfg, loop.compressor, frame))
+    count = int(jax.device_get(reduced.num_tokens))
+    jax.block_until_ready(
+        act_compact(cfg, params, text, reduced, select_bucket(count, buckets), sampling_key(loop))
+    )
+    return _ms(start)
 
 
 def run_deployment(
@@ -314,6 +383,8 @@ def run_deployment(
     buckets: Sequence[int] | None = None,
     on_call: Callable[[int, StepRecord, dict], None] | None = None,
     until_episodes: int | None = None,
+    lat: latency.Latency | None = None,
+    measured_latency: bool = False,
 ) -> tuple[list[StepRecord], DeployStats]:
     """Runs the deployment loop for ``num_calls`` calls (default ``cfg.num_calls``).
 
@@ -324,6 +395,8 @@ def run_deployment(
         token is ever dropped).
       on_call: called after each call with ``(index, record, extras)`` (progress bars, figures).
       until_episodes: stop once this many episodes have ended.
+      lat: each call's `latency.Latency` (a ``cfg.latency_mode`` other than ``"off"``).
+      measured_latency: each call waits its own measured policy time instead (module docstring).
 
     Returns:
       ``(records, stats)``: one host-side `StepRecord` per call and the `DeployStats`.
@@ -338,11 +411,18 @@ def run_deployment(
     stats = DeployStats()
     # Built by jit like every later state, so the first call's inputs are placed as the later
     # calls' are (an eagerly built state made the second call compile everything once more).
-    loop = _init_loop(cfg, key)
+    if measured_latency and (lat is not None or cfg.latency_mode == "off"):
+        raise ValueError(
+            "run_deployment: measured_latency needs a LoopConfig.latency_mode of 'sync' or "
+            f"'async' (got {cfg.latency_mode!r}) and no lat"
+        )
+    loop = _init_loop(cfg, key, lat)
     records = []
     ended = 0
     for index in range(cfg.num_calls if num_calls is None else num_calls):
-        loop, record, extras = deploy_step(cfg, params, text, loop, buckets, stats)
+        loop, record, extras = deploy_step(
+            cfg, params, text, loop, buckets, stats, measured_latency
+        )
         record = jax.device_get(record)
         records.append(record)
         if on_call is not None:

@@ -12,9 +12,29 @@ iteration is one *model call*:
 4. map the model's text→image attention back to the N slots by position (it feeds the next Frame),
    keep the first 7 action dims (LIBERO layout) and execute the first ``execute`` of the H actions
    (openpi's LIBERO habit), stepping MJX after each;
-5. auto-reset (brax style): when the episode succeeded or ran out of calls, env state, compressor
-   state, attention and chunk become ``where(done, fresh, current)`` with a fresh, differently
-   seeded scene.
+5. auto-reset (brax style): when the episode succeeded or ran out of calls (or of simulated time),
+   env state, compressor state, attention and chunk become ``where(done, fresh, current)`` with a
+   fresh, differently seeded scene.
+
+The world does not wait for the model (issue 28): with ``LoopConfig.latency_mode`` ``"sync"`` or
+``"async"``, each call costs ``d`` control steps of simulated time (`depthcache_jax.latency`: a
+fixed number of steps, a latency in ms, or ms linear in the tokens), during which the world keeps
+going, before the call's own ``execute`` actions:
+
+* ``"sync"`` (openpi's LIBERO runner on a real clock): the robot holds still while it waits (the
+  hold action is all NaN, the controller's "no change": set points and gripper command stay);
+* ``"async"`` (real deployments, RTC's naive baseline): the robot keeps executing the previous
+  chunk from where it stopped, then executes the new chunk from index ``d`` (its first ``d``
+  actions were meant for the time already spent waiting). Where the previous chunk runs out, and
+  past the new chunk's end (``d + execute > H``), the robot holds, as in ``"sync"``; at an
+  episode start there is no previous chunk, so the first wait holds.
+
+``d`` is data (`latency.Latency` in the `LoopState`, or given per call), so one compile serves
+every latency; ``d = 0`` gives the ``"off"`` loop (the frozen world) bit for bit. An episode's
+budget is in simulated time as well: it ends once the sim has run ``episode_calls · execute``
+control steps, so a slower model gets fewer calls. Each record carries the sim's step counter, the
+call's ``d`` and the episode's event steps (push, grasp after the push, success): `episode_stats`
+turns them into completion and recovery times in simulated seconds.
 
 The identity compressor (``compressors.get("identity")``) gives the uncompressed reference in the
 same code path; FastV (kind ``"model"``) prunes inside the model via its prune hook.
@@ -40,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from depthcache_jax import compressors, models, sim
+from depthcache_jax import compressors, latency, models, sim
 from depthcache_jax.compressors import MODEL, Compressor
 from depthcache_jax.config import (
     AUXILIARY,
@@ -54,6 +74,8 @@ from depthcache_jax.types import Frame
 
 #: LIBERO action layout: the sim executes the first 7 dims of the model's (padded) action vector.
 SIM_ACTION_DIM = 7
+#: Latency modes of the loop (`LoopConfig.latency_mode`, module docstring).
+LATENCY_MODES = ("off", "sync", "async")
 #: Sim camera → model camera, in observation order.
 CAMERA_MAP = {"third_person": "base_0_rgb", "wrist": "left_wrist_0_rgb"}
 
@@ -73,6 +95,9 @@ class LoopConfig:
         concatenated cameras: a valid token keeps its uncompressed id) or ``"cumsum"`` (openpi's
         cumsum(mask) − 1).
       proportional_attention: add log(size) to merged tokens' attention logits (ToMe); default off.
+      latency_mode: ``"off"`` (the world waits for the model: today's loop), ``"sync"`` (the robot
+        holds still for the call's ``d`` control steps) or ``"async"`` (it keeps executing the
+        previous chunk); see the module docstring. ``d`` itself is data (`latency.Latency`).
     """
 
     task: Any
@@ -83,6 +108,7 @@ class LoopConfig:
     episode_calls: int | None = None
     positions: Literal["patch", "cumsum"] = "patch"
     proportional_attention: bool = False
+    latency_mode: Literal["off", "sync", "async"] = "off"
 
     def __post_init__(self):
         owner = "LoopConfig"
@@ -101,6 +127,7 @@ class LoopConfig:
         check_int(owner, "episode_calls", self.episode_calls, 1, optional=True)
         check_choice(owner, "positions", self.positions, ("patch", "cumsum"))
         check_bool(owner, "proportional_attention", self.proportional_attention)
+        check_choice(owner, "latency_mode", self.latency_mode, LATENCY_MODES)
         views = self.compressor.views
         grid = self.model.vision.image_size // self.model.vision.patch_size
         for view in views:
@@ -205,12 +232,16 @@ class TaskSpec:
       plan_dest: ``[3]`` int32 destination per stage (``-1`` bin, ``k`` on cube ``k``).
       perturb: bool, the one-off push is armed.
       episode_calls: int32 model calls per episode before a forced reset.
+      episode_steps: int32 control steps of simulated time per episode before a forced reset
+        (``episode_calls · execute``: the same budget while the world waits for the model, fewer
+        calls when each call also costs a latency).
     """
 
     plan_obj: jax.Array
     plan_dest: jax.Array
     perturb: jax.Array
     episode_calls: jax.Array
+    episode_steps: jax.Array
 
 
 def loop_task(cfg: LoopConfig, task=None):
@@ -247,7 +278,8 @@ def loop_task(cfg: LoopConfig, task=None):
 def task_spec(cfg: LoopConfig, task=None) -> TaskSpec:
     """The `TaskSpec` of ``task`` (`loop_task`: a `sim.Task`, a task name, or None for
     ``cfg.task``) in the loop of ``cfg``: its episode lasts ``⌈task.max_steps / cfg.execute⌉``
-    calls (``cfg.episode_calls`` when set).
+    calls (``cfg.episode_calls`` when set) and at most that many times ``cfg.execute`` control
+    steps of simulated time.
 
     Raises:
       ValueError: from `loop_task`, for a task the loop cannot render.
@@ -259,6 +291,42 @@ def task_spec(cfg: LoopConfig, task=None) -> TaskSpec:
         plan_dest=jnp.asarray(task.plan_dest, jnp.int32),
         perturb=jnp.asarray(task.perturb, bool),
         episode_calls=jnp.asarray(calls, jnp.int32),
+        episode_steps=jnp.asarray(calls * cfg.execute, jnp.int32),
+    )
+
+
+@struct.dataclass
+class ClockState:
+    """Simulated-time book-keeping of one environment: the latency and the episode's events.
+
+    Event steps are the sim's step counter (``EnvState.step``, control steps since the episode's
+    reset) right after the control step where the event first happened; ``-1``: not (yet).
+
+    Attributes:
+      latency: the environment's `latency.Latency` (kept across episodes).
+      cursor: int32 index in the loop's last chunk of the next action the robot would execute
+        (``"async"`` resumes there while it waits); ``H`` at an episode start (nothing queued).
+      push_step: int32, the perturbation fired (``perturb`` only).
+      grasp_step: int32, the pushed cube was first held after the push.
+      success_step: int32, the task was first solved.
+    """
+
+    latency: latency.Latency
+    cursor: jax.Array
+    push_step: jax.Array
+    grasp_step: jax.Array
+    success_step: jax.Array
+
+
+def init_clock(cfg: LoopConfig, lat: latency.Latency | None = None) -> ClockState:
+    """The `ClockState` of an episode start (``lat`` default `latency.zero`)."""
+    never = jnp.asarray(-1, jnp.int32)
+    return ClockState(
+        latency=latency.zero() if lat is None else lat,
+        cursor=jnp.asarray(cfg.model.action_horizon, jnp.int32),
+        push_step=never,
+        grasp_step=never,
+        success_step=never,
     )
 
 
@@ -276,6 +344,7 @@ class LoopState:
       call: int32 model calls made in the current episode.
       total_calls: int32 model calls made since `init_loop`.
       task: the environment's `TaskSpec` (every episode of the environment is of this task).
+      clock: the environment's `ClockState` (latency, async queue cursor, event steps).
     """
 
     env: Any
@@ -287,6 +356,7 @@ class LoopState:
     call: jax.Array
     total_calls: jax.Array
     task: TaskSpec
+    clock: ClockState
 
 
 @struct.dataclass
@@ -304,6 +374,9 @@ class StepRecord:
       episode: int32 index of the episode this call belongs to.
       reinits: int32 re-initializations (eq. (4)) of the compressor so far in this episode, for a
         compressor whose state counts them (DepthCache's ``reinit_count``); 0 for the others.
+      delay: int32 control steps ``d`` the world ran while this call's model thought (0: ``"off"``).
+      sim_step: int32 the sim's step counter after this call (control steps since the reset).
+      push_step, grasp_step, success_step: int32 the episode's event steps so far (`ClockState`).
     """
 
     num_tokens: jax.Array
@@ -315,6 +388,11 @@ class StepRecord:
     done: jax.Array
     episode: jax.Array
     reinits: jax.Array
+    delay: jax.Array
+    sim_step: jax.Array
+    push_step: jax.Array
+    grasp_step: jax.Array
+    success_step: jax.Array
 
 
 def _reinit_count(compressor_state) -> jax.Array:
@@ -323,7 +401,9 @@ def _reinit_count(compressor_state) -> jax.Array:
     return jnp.zeros((), jnp.int32) if count is None else jnp.asarray(count, jnp.int32)
 
 
-def _fresh(cfg: LoopConfig, key: jax.Array, episode, total_calls, task: TaskSpec) -> LoopState:
+def _fresh(
+    cfg: LoopConfig, key: jax.Array, episode, total_calls, task: TaskSpec, lat: latency.Latency
+) -> LoopState:
     episode_key = jax.random.fold_in(key, episode)
     env = sim.tasks.reset_state(
         cfg.task.scene, episode_key, task.plan_obj, task.plan_dest, task.perturb
@@ -338,13 +418,32 @@ def _fresh(cfg: LoopConfig, key: jax.Array, episode, total_calls, task: TaskSpec
         call=jnp.zeros((), jnp.int32),
         total_calls=jnp.asarray(total_calls, jnp.int32),
         task=task,
+        clock=init_clock(cfg, lat),
     )
 
 
-def init_loop(cfg: LoopConfig, key: jax.Array, task: TaskSpec | None = None) -> LoopState:
+def init_loop(
+    cfg: LoopConfig,
+    key: jax.Array,
+    task: TaskSpec | None = None,
+    lat: latency.Latency | None = None,
+) -> LoopState:
     """The loop's state before the first call: episode 0 of the environment seeded by ``key``,
-    of ``task`` (default ``task_spec(cfg)``, the loop's own task)."""
-    return _fresh(cfg, key, 0, 0, task_spec(cfg) if task is None else task)
+    of ``task`` (default ``task_spec(cfg)``, the loop's own task), each call costing ``lat``
+    (default `latency.zero`; only read when ``cfg.latency_mode`` is not ``"off"``).
+    """
+    check_latency(cfg, lat)
+    task = task_spec(cfg) if task is None else task
+    return _fresh(cfg, key, 0, 0, task, latency.zero() if lat is None else lat)
+
+
+def check_latency(cfg: LoopConfig, lat) -> None:
+    """Raises ValueError (at trace time) for a latency the loop of ``cfg`` would ignore."""
+    if lat is not None and cfg.latency_mode == "off":
+        raise ValueError(
+            "rollout: a latency was given but LoopConfig.latency_mode is 'off' (the world waits "
+            "for the model); use latency_mode='sync' or 'async'"
+        )
 
 
 def observe_frame(cfg: LoopConfig, params, loop: LoopState) -> tuple[Frame, Any]:
@@ -414,15 +513,114 @@ def act(
     return chunk, attention_slots, kept_slots, kept.sum().astype(jnp.int32)
 
 
-def execute_chunk(cfg: LoopConfig, env, chunk) -> tuple[Any, jax.Array]:
-    """Executes the first ``cfg.execute`` actions of ``chunk``; ``(env, solved at any point)``."""
+def _hold() -> jax.Array:
+    """``[7]`` the hold action: all NaN, the controller's "no change" (set points and gripper
+    command stay; `sim.controller.sanitize_action`)."""
+    return jnp.full((SIM_ACTION_DIM,), jnp.nan, jnp.float32)
 
-    def one(state, action):
-        state = cfg.task.step(state, action)
-        return state, cfg.task.success(state)
 
-    env, solved = jax.lax.scan(one, env, chunk[: cfg.execute])
-    return env, solved.any()
+def _track(cfg: LoopConfig, before, env, clock: ClockState) -> ClockState:
+    """``clock`` with the event steps of the control step ``before → env``."""
+    fired = env.pushed & ~before.pushed
+    push = jnp.where((clock.push_step < 0) & fired, env.step, clock.push_step)
+    held = sim.tasks.grasped(cfg.task.scene, env.data)[env.push_obj]
+    grasp = jnp.where((clock.grasp_step < 0) & (push >= 0) & held, env.step, clock.grasp_step)
+    solved = cfg.task.success(env)
+    success = jnp.where((clock.success_step < 0) & solved, env.step, clock.success_step)
+    return clock.replace(push_step=push, grasp_step=grasp, success_step=success)
+
+
+def _control(cfg: LoopConfig, env, clock: ClockState, action):
+    """One control step: ``(env, solved after it, clock with its events)``."""
+    nxt = cfg.task.step(env, action)
+    return nxt, cfg.task.success(nxt), _track(cfg, env, nxt, clock)
+
+
+def execute_chunk(cfg: LoopConfig, env, chunk, clock: ClockState | None = None):
+    """Executes the first ``cfg.execute`` actions of ``chunk``: ``(env, solved at any point)``,
+    and the ``clock`` with the steps' events when one is given (``(env, solved, clock)``)."""
+    track = clock is not None
+    clock = init_clock(cfg) if clock is None else clock
+
+    def one(carry, action):
+        state, events = carry
+        state, solved, events = _control(cfg, state, events, action)
+        return (state, events), solved
+
+    (env, clock), solved = jax.lax.scan(one, (env, clock), chunk[: cfg.execute])
+    return (env, solved.any(), clock) if track else (env, solved.any())
+
+
+def wait_actions(cfg: LoopConfig, previous, cursor) -> tuple[jax.Array, jax.Array]:
+    """What the robot does while a call's model thinks, as a function of the wait's step ``i``.
+
+    Returns ``(actions [H + 1, 7], start)``: wait step ``i`` applies ``actions[min(start + i, H)]``:
+    in ``"async"`` the previous chunk from ``cursor`` on, then holds (row ``H`` is the hold
+    action); in ``"sync"`` ``start = H``, hold throughout.
+    """
+    queue = jnp.concatenate([previous.astype(jnp.float32), _hold()[None]])
+    start = cursor if cfg.latency_mode == "async" else cfg.model.action_horizon
+    return queue, jnp.asarray(start, jnp.int32)
+
+
+def fresh_actions(cfg: LoopConfig, chunk, delay) -> jax.Array:
+    """``[execute, 7]`` the new chunk's actions the robot executes after the wait: ``chunk[j]``
+    in ``"sync"``, ``chunk[delay + j]`` in ``"async"`` (the hold action past the chunk's end)."""
+    if cfg.latency_mode != "async":
+        return chunk[: cfg.execute]
+    horizon = cfg.model.action_horizon
+    index = delay + jnp.arange(cfg.execute)
+    picked = chunk[jnp.clip(index, 0, horizon - 1)]
+    return jnp.where((index < horizon)[:, None], picked, _hold()[None])
+
+
+def execute_call(
+    cfg: LoopConfig, env, clock: ClockState, previous, chunk, count, delay=None
+) -> tuple[Any, jax.Array, ClockState, jax.Array]:
+    """The world's control steps for one model call: the wait, then the call's own actions.
+
+    Args:
+      cfg: the static `LoopConfig` (its ``latency_mode``).
+      env: the `sim.EnvState` at the call's observation.
+      clock: the environment's `ClockState`.
+      previous: ``[H, 7]`` the last call's chunk (``"async"`` executes it while waiting).
+      chunk: ``[H, 7]`` this call's chunk.
+      count: int32 image tokens the language model saw (a `latency.linear` latency reads it).
+      delay: int32 control steps of this call's wait; default from ``clock.latency`` and
+        ``count`` (`latency.delay_steps`). ``"off"`` ignores it and waits 0 steps.
+
+    Returns:
+      ``(env, solved at any step of the call, clock, delay)``: the world ``delay + execute``
+      control steps later (``execute`` in ``"off"``).
+    """
+    if cfg.latency_mode == "off":
+        env, solved, clock = execute_chunk(cfg, env, chunk, clock)
+        cursor = jnp.asarray(cfg.execute, jnp.int32)
+        return env, solved, clock.replace(cursor=cursor), jnp.zeros((), jnp.int32)
+    if delay is None:
+        delay = latency.delay_steps(clock.latency, count, cfg.task.control_dt)
+    delay = jnp.clip(jnp.asarray(delay, jnp.int32), 0, latency.MAX_DELAY)
+    horizon = cfg.model.action_horizon
+    queue, start = wait_actions(cfg, previous, clock.cursor)
+
+    def waiting(carry):
+        return carry[0] < delay
+
+    def wait_step(carry):
+        step, state, solved, events = carry
+        action = queue[jnp.minimum(start + step, horizon)]
+        state, now, events = _control(cfg, state, events, action)
+        return step + 1, state, solved | now, events
+
+    # A while loop, not a scan over a fixed capacity: a call pays only for its own d (under vmap,
+    # for the batch's largest), and d = 0 leaves the state untouched bit for bit.
+    _, env, waited, clock = jax.lax.while_loop(
+        waiting, wait_step, (jnp.zeros((), jnp.int32), env, jnp.zeros((), bool), clock)
+    )
+    env, solved, clock = execute_chunk(cfg, env, fresh_actions(cfg, chunk, delay), clock)
+    offset = delay if cfg.latency_mode == "async" else 0
+    cursor = jnp.minimum(offset + cfg.execute, horizon).astype(jnp.int32)
+    return env, waited | solved, clock.replace(cursor=cursor), delay
 
 
 def advance(
@@ -436,10 +634,18 @@ def advance(
     kept,
     count,
     carrying,
+    clock: ClockState | None = None,
+    delay=None,
 ) -> tuple[LoopState, StepRecord]:
-    """Book-keeping after a call: the record and the auto-reset ``where(done, fresh, current)``."""
+    """Book-keeping after a call: the record and the auto-reset ``where(done, fresh, current)``.
+
+    ``clock`` and ``delay`` are `execute_call`'s (default: the loop's clock, no delay). The
+    episode ends on success, after ``episode_calls`` calls or once the sim ran ``episode_steps``.
+    """
+    clock = loop.clock if clock is None else clock
+    delay = jnp.zeros((), jnp.int32) if delay is None else jnp.asarray(delay, jnp.int32)
     call = loop.call + 1
-    done = success | (call >= loop.task.episode_calls)
+    done = success | (call >= loop.task.episode_calls) | (env.step >= loop.task.episode_steps)
     total = loop.total_calls + 1
     current = loop.replace(
         env=env,
@@ -448,8 +654,9 @@ def advance(
         chunk=chunk,
         call=call,
         total_calls=total,
+        clock=clock,
     )
-    fresh = _fresh(cfg, loop.key, loop.episode + 1, total, loop.task)
+    fresh = _fresh(cfg, loop.key, loop.episode + 1, total, loop.task, clock.latency)
     record = StepRecord(
         num_tokens=count,
         kept=kept,
@@ -460,6 +667,11 @@ def advance(
         done=done,
         episode=loop.episode,
         reinits=_reinit_count(compressor_state),
+        delay=delay,
+        sim_step=env.step,
+        push_step=clock.push_step,
+        grasp_step=clock.grasp_step,
+        success_step=clock.success_step,
     )
     nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, current)
     return nxt, record
@@ -480,14 +692,30 @@ def loop_step(cfg: LoopConfig, params, text, loop: LoopState) -> tuple[LoopState
         reduced.sizes,
         key,
     )
-    env, success = execute_chunk(cfg, loop.env, chunk)
+    env, success, clock, delay = execute_call(cfg, loop.env, loop.clock, loop.chunk, chunk, count)
     return advance(
-        cfg, loop, compressor_state, chunk, attention, env, success, kept, count, obs.carrying
+        cfg,
+        loop,
+        compressor_state,
+        chunk,
+        attention,
+        env,
+        success,
+        kept,
+        count,
+        obs.carrying,
+        clock,
+        delay,
     )
 
 
 def rollout(
-    cfg: LoopConfig, params, text, key: jax.Array, task: TaskSpec | None = None
+    cfg: LoopConfig,
+    params,
+    text,
+    key: jax.Array,
+    task: TaskSpec | None = None,
+    lat: latency.Latency | None = None,
 ) -> tuple[LoopState, StepRecord]:
     """``cfg.num_calls`` model calls of the closed loop inside one ``lax.scan``.
 
@@ -499,13 +727,16 @@ def rollout(
       task: the environment's `TaskSpec` (default the loop's own task). ``vmap`` over specs and
         their instructions (``text``) runs several tasks in one compile; give ``cfg`` the
         ``num_calls`` of the longest.
+      lat: the environment's `latency.Latency` (default `latency.zero`), for a ``cfg`` whose
+        ``latency_mode`` is ``"sync"`` or ``"async"``. It is data: ``vmap`` over it, or call the
+        jitted rollout with another value, and the compile is reused.
 
     Returns:
       ``(final LoopState, records)``: a `StepRecord` with a leading ``[num_calls]`` axis.
     """
     return jax.lax.scan(
         lambda loop, _: loop_step(cfg, params, text, loop),
-        init_loop(cfg, key, task),
+        init_loop(cfg, key, task, lat),
         None,
         length=cfg.num_calls,
     )
@@ -516,3 +747,39 @@ def episode_success(records: StepRecord) -> np.ndarray:
     episodes = np.asarray(records.episode)
     success = np.asarray(records.success)
     return np.array([bool(success[episodes == e].any()) for e in np.unique(episodes)])
+
+
+def episode_stats(records: StepRecord, control_dt: float) -> dict[str, np.ndarray]:
+    """Per finished-or-running episode (in order, host side, one environment), in simulated time.
+
+    Args:
+      records: one environment's stacked `StepRecord` (``[num_calls]`` leaves).
+      control_dt: seconds per control step (`sim.Task.control_dt`).
+
+    Returns:
+      A dict of ``[episodes]`` arrays: ``success`` (bool), ``done`` (the episode ended within the
+      records), ``calls``, ``sim_s`` (simulated seconds the episode ran), ``completion_s``
+      (seconds to the first success; NaN if none), ``push_s`` (seconds at the push; NaN if none),
+      ``recovery_s`` (seconds from the push to the first grasp of the pushed cube after it; NaN
+      without a push or a grasp) and ``mean_delay`` (control steps waited per call).
+    """
+    rec = jax.tree.map(np.asarray, records)
+    rows = {k: [] for k in ("success", "done", "calls", "sim_s", "completion_s", "push_s")}
+    rows |= {"recovery_s": [], "mean_delay": []}
+
+    def seconds(step):
+        return float(step) * control_dt if step >= 0 else float("nan")
+
+    for episode in np.unique(rec.episode):
+        where = np.nonzero(rec.episode == episode)[0]
+        last = where[-1]
+        push, grasp = int(rec.push_step[last]), int(rec.grasp_step[last])
+        rows["success"].append(bool(rec.success[where].any()))
+        rows["done"].append(bool(rec.done[last]))
+        rows["calls"].append(int(where.size))
+        rows["sim_s"].append(seconds(int(rec.sim_step[last])))
+        rows["completion_s"].append(seconds(int(rec.success_step[last])))
+        rows["push_s"].append(seconds(push))
+        rows["recovery_s"].append(seconds(grasp - push) if push >= 0 and grasp >= 0 else np.nan)
+        rows["mean_delay"].append(float(rec.delay[where].mean()))
+    return {k: np.asarray(v) for k, v in rows.items()}
