@@ -766,6 +766,9 @@ def main(argv=None) -> None:
         "--per-module", type=int, default=None, help="only the first N edits of each"
     )
     parser.add_argument("--skip", action="append", default=[], help="notes of edits already run")
+    parser.add_argument(
+        "--select", action="append", default=[], help="only the edits of these notes"
+    )
     args = parser.parse_args(argv)
     commit = _git("rev-parse", args.commit).strip()
     modules = args.only or list(TESTS)
@@ -790,6 +793,7 @@ def main(argv=None) -> None:
                     if status != "survived":
                         raise SystemExit(f"{module}: the unedited tests do not pass: {detail}")
                 edits = [e for e in EDITS if e.module == module and e.note not in args.skip]
+                edits = [e for e in edits if not args.select or e.note in args.select]
                 for edit in edits[: args.per_module]:
                     path = copy / edit.path
                     original = path.read_text()

@@ -135,8 +135,11 @@ def test_half_beta_mixes_per_call_and_noise_moves_only_xyz(collector, monkeypatc
     want = np.broadcast_to(STEPS_SO_FAR * EXPERT, noisy[..., 1:].shape)
     np.testing.assert_allclose(noisy[..., 1:], want, atol=1e-6)
     assert np.abs(noisy[..., 0] - STEPS_SO_FAR[..., 0] * EXPERT).max() > 0.1
-    # clipped to [-1, 1]: one call adds at most EXECUTE in magnitude
-    assert np.abs(noisy[0, :, 0]).max() <= EXECUTE + 1e-6
+    # clipped to [-1, 1]: one call adds at most EXECUTE in magnitude, and big offsets hit it
+    added = noisy[..., 0].copy()
+    added[[1, 3]] -= noisy[[0, 2], :, 0]  # the second call of an episode: minus the first's sum
+    assert np.abs(added).max() <= EXECUTE + 1e-6
+    assert np.isclose(np.abs(added), EXECUTE, atol=1e-6).any()
 
 
 # ---- EMA -----------------------------------------------------------------------------------------
