@@ -769,7 +769,14 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--select", action="append", default=[], help="only the edits of these notes"
     )
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        help="combine earlier runs' .json (later files win per edit) into --out",
+    )
     args = parser.parse_args(argv)
+    if args.merge:
+        return _merge(pathlib.Path(args.out), [pathlib.Path(p) for p in args.merge], argv)
     commit = _git("rev-parse", args.commit).strip()
     modules = args.only or list(TESTS)
     out = pathlib.Path(args.out)
@@ -822,6 +829,27 @@ def main(argv=None) -> None:
     _write(out, rows, commit, argv)
 
 
+def _merge(out: pathlib.Path, files: list[pathlib.Path], argv) -> None:
+    """One table from several partial runs: per edit the last run's row, with the first run's
+    status kept as ``first_status`` where a rerun (after tests were added) changed it."""
+    latest, first, runs = {}, {}, []
+    for file in files:
+        run = json.loads(file.read_text())
+        runs.append({k: run[k] for k in ("command", "commit", "device", "date")})
+        for row in run["rows"]:
+            key = (row["module"], row["note"])
+            first.setdefault(key, row["status"])
+            latest[key] = dict(row, commit=run["commit"])
+    order = {(e.module, e.note): i for i, e in enumerate(EDITS)}
+    rows = []
+    for key in sorted(latest, key=lambda k: order.get(k, len(order))):
+        row = latest[key]
+        if first[key] != row["status"]:
+            row["first_status"] = first[key]
+        rows.append(row)
+    _write(out, rows, ", ".join(sorted({r["commit"][:12] for r in runs})), argv, runs)
+
+
 def _summary(rows):
     per_module = {}
     for row in rows:
@@ -843,7 +871,7 @@ def _summary(rows):
     return per_module
 
 
-def _write(out: pathlib.Path, rows, commit, argv) -> None:
+def _write(out: pathlib.Path, rows, commit, argv, runs=None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(
         command="python experiments/mutation_edits.py " + " ".join(argv or sys.argv[1:]),
@@ -858,12 +886,23 @@ def _write(out: pathlib.Path, rows, commit, argv) -> None:
     lines = [
         "# One-line-edit (mutation) run",
         "",
-        f"Command: `{meta['command']}`; commit `{commit[:12]}`; device: {meta['device']}; "
+        f"Command: `{meta['command']}`; commit `{commit if ',' in commit else commit[:12]}`; device: {meta['device']}; "
         f"date: {meta['date']}.",
         "",
         "Each edit ran its module's test files (`pytest -x -n 0`) in a scratch worktree of the "
         "commit. A timeout counts as killed.",
         "",
+        *(
+            [
+                "Merged from these runs (a later run's row wins for an edit it re-ran; "
+                "`was` gives the first run's status):",
+                "",
+                *(f"- `{r['command']}` at `{r['commit'][:12]}`, {r['date']}" for r in runs),
+                "",
+            ]
+            if runs
+            else []
+        ),
         "| module | edits | killed | survived (not equivalent) | equivalent | kill rate (non-equivalent) |",
         "|---|---|---|---|---|---|",
     ]

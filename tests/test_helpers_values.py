@@ -75,6 +75,7 @@ def test_compact_padding_is_zero_masked_and_repeats_the_last_valid_position():
     np.testing.assert_array_equal(tokens[:4], TOKENS[[0, 2, 3, 5]])
     np.testing.assert_array_equal(tokens[4:], 0.0)
     np.testing.assert_array_equal(positions, [10, 12, 20, 30, 30, 30, 30])
+    assert int(overflow_count(_reduced(), 7)) == 0  # room to spare is no overflow, not -3
 
 
 def test_compact_overflow_merges_the_rest_into_the_last_slot_by_size():
