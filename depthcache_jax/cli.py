@@ -23,6 +23,8 @@ token map and ``summary.json``.
 Example:
   python -m depthcache_jax                                   # closed loop, 2 episodes each
   python -m depthcache_jax --episodes 1 --compressors depthcache,tome_uniform
+  python -m depthcache_jax --latency measured          # the world runs while the model thinks
+  python -m depthcache_jax --latency 150 --latency-mode async --task perturb
   python -m depthcache_jax --synthetic --steps 60
   python -m depthcache_jax --synthetic --grid 4 --resolution 16 --token-dim 8 --steps 12 --out /tmp/o
 """
@@ -118,6 +120,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     loop.add_argument(
         "--sim-resolution", type=int, default=None, help="render size; by default the model's"
+    )
+    loop.add_argument(
+        "--latency",
+        default="off",
+        metavar="off|measured|MS",
+        help="the world keeps going while the model thinks (docs/latency.md): 'measured' waits "
+        "each call's own policy time on this device, a number waits that many ms a call; "
+        "converted to control steps at the sim's rate",
+    )
+    loop.add_argument(
+        "--latency-mode",
+        default="sync",
+        choices=("sync", "async"),
+        help="while waiting the robot holds still (sync, openpi's LIBERO runner) or keeps "
+        "executing the previous chunk (async, as deployed robots)",
     )
     synthetic = parser.add_argument_group("--synthetic mode only")
     synthetic.add_argument("--steps", type=int, default=60, help="steps per episode")
@@ -320,6 +337,24 @@ def run_synthetic(args: argparse.Namespace) -> dict:
     return summary
 
 
+def parse_latency(value: str) -> float | str | None:
+    """``--latency``: None (``off``), ``"measured"`` or milliseconds (a number >= 0).
+
+    Raises:
+      SystemExit: anything else, naming the flag.
+    """
+    value = str(value).strip().lower()
+    if value in ("off", "measured"):
+        return None if value == "off" else value
+    try:
+        ms = float(value)
+    except ValueError:
+        ms = -1.0
+    if not 0 <= ms < float("inf"):
+        raise SystemExit(f"--latency expects off, measured or a number of ms >= 0, got {value!r}")
+    return ms
+
+
 def resolve_loop(args):
     """What the main job and ``experiments/eval_success.py`` both start from.
 
@@ -438,6 +473,11 @@ def fit_compressor(compressor, model, overrides: dict):
     return compressor.replace(prune_layer=config.prune_layer), f"{compressor.name}: {note}"
 
 
+def _seconds(value) -> str:
+    """``"1.25"`` or ``"-"`` for a missing (None / NaN) number of seconds."""
+    return "-" if value is None or not np.isfinite(value) else f"{float(value):.2f}"
+
+
 def _primary_tokens(cfg, reduced) -> int:
     """Valid tokens of the compressor's primary (first) view in one `Reduced`."""
     count = cfg.compressor.views[0].num_patches
@@ -464,7 +504,7 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
     import jax
     from tqdm.auto import tqdm
 
-    from depthcache_jax import compressors, deploy, rollout
+    from depthcache_jax import compressors, deploy, latency, rollout
 
     compressor = compressors.get(name)
     fields = {f.name for f in dataclasses.fields(compressor.config)}
@@ -472,8 +512,14 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
     compressor, note = fit_compressor(compressor.replace(**applied), model, applied)
     if note:
         print(note)
+    wait = parse_latency(getattr(args, "latency", "off"))
     cfg = rollout.make_loop_config(
-        base.task, model, compressor, execute=args.execute, num_calls=base.calls_per_episode
+        base.task,
+        model,
+        compressor,
+        execute=args.execute,
+        num_calls=base.calls_per_episode,
+        latency_mode="off" if wait is None else args.latency_mode,
     )
     frames = []
     capture = capture_video and cfg.compressor.kind != compressors.MODEL and name != "identity"
@@ -495,10 +541,13 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
             num_calls=calls,
             on_call=on_call,
             until_episodes=args.episodes,
+            lat=latency.fixed_ms(wait) if isinstance(wait, float) else None,
+            measured_latency=wait == "measured",
         )
     finally:
         bar.close()
     summary = stats.summary()
+    summary["sim"] = _sim_summary(records, cfg, wait)
     success = [bool(r.success) for r in records if bool(r.done)]
     counts = [int(r.num_tokens) for r in records]
     summary.update(
@@ -513,6 +562,32 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
     if note:
         summary["note"] = note
     return summary, counts, ((name, cfg, frames) if capture and frames else None)
+
+
+def _sim_summary(records, cfg, wait) -> dict:
+    """The episodes in simulated time (`rollout.episode_stats`): the latency waited per call, the
+    seconds to success and, on ``perturb``, from the push to the grasp (NaN → None)."""
+    from depthcache_jax import rollout
+
+    fields = rollout.StepRecord.__dataclass_fields__
+    stacked = rollout.StepRecord(**{k: np.stack([getattr(r, k) for r in records]) for k in fields})
+    stats = rollout.episode_stats(stacked, cfg.task.control_dt)
+    done = stats["done"]
+    clean = lambda values: [None if np.isnan(v) else round(float(v), 3) for v in values[done]]
+    finite = lambda values: values[done][np.isfinite(values[done])]
+    completion, recovery = finite(stats["completion_s"]), finite(stats["recovery_s"])
+    return {
+        "latency": "off" if wait is None else wait,
+        "latency_mode": cfg.latency_mode,
+        "control_ms": 1e3 * cfg.task.control_dt,
+        "wait_steps_mean": float(np.mean([int(r.delay) for r in records])),
+        "calls_per_episode": float(np.mean(stats["calls"][done])) if done.any() else None,
+        "episode_s": clean(stats["sim_s"]),
+        "completion_s": clean(stats["completion_s"]),
+        "recovery_s": clean(stats["recovery_s"]),
+        "completion_s_median": float(np.median(completion)) if completion.size else None,
+        "recovery_s_median": float(np.median(recovery)) if recovery.size else None,
+    }
 
 
 def run_closed_loop(args: argparse.Namespace) -> dict:
@@ -536,6 +611,14 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
         f"{args.execute} actions per compressor, device {jax.devices()[0].device_kind}"
     )
     print(f"policy: {note}")
+    wait = parse_latency(args.latency)
+    if wait is not None:
+        what = "each call's measured policy time" if wait == "measured" else f"{wait:g} ms a call"
+        print(
+            f"latency: the world keeps going for {what} ({args.latency_mode}: the robot "
+            + ("holds still" if args.latency_mode == "sync" else "executes the previous chunk")
+            + f" meanwhile), at {1e3 * base.task.control_dt:g} ms a control step"
+        )
     text = rollout.instruction_tokens(base)
     overrides = parse_overrides(args.set)
     if overrides:
@@ -571,8 +654,17 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
                 "xla": f"{summary['backend_compiles']} ({summary['compile_s']:.0f} s)",
                 "waste": f"{summary['padding_waste']:.3f}",
                 "nonfinite": summary["nonfinite_tokens"],
+                "wait": f"{summary['sim']['wait_steps_mean']:.1f}",
+                "calls": f"{summary['sim']['calls_per_episode'] or float('nan'):.1f}",
+                "episode_s": _seconds(np.mean(summary["sim"]["episode_s"] or [np.nan])),
+                "recovery": _seconds(summary["sim"]["recovery_s_median"]),
             }
         )
+    latency_columns = []
+    if wait is not None:
+        latency_columns = [("wait", "wait steps/call"), ("calls", "calls/episode")]
+        latency_columns += [("episode_s", "sim s/episode")]
+        latency_columns += [("recovery", "recovery s")] if base.task.perturb else []
     print(
         format_table(
             rows,
@@ -590,6 +682,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
                 ("xla", "XLA compiles"),
                 ("waste", "padding waste"),
                 ("nonfinite", "non-finite tokens"),
+                *latency_columns,
             ],
         )
     )
@@ -665,6 +758,8 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
         "backend": jax.default_backend(),
         "num_tokens_total": total,
         "execute": args.execute,
+        "latency": "off" if wait is None else wait,
+        "latency_mode": "off" if wait is None else args.latency_mode,
         "seed": args.seed,
         "compressor_overrides": overrides,
         "compressors": results,

@@ -1,0 +1,408 @@
+"""The latency-aware loop (issue 28): the world keeps going while the model thinks.
+
+Tiny config, identity compressor, 5 calls of 2-call episodes. Compiles dominate on CPU, so each
+jitted function is built once per module: the frozen-world ("off") rollout, the "sync" and the
+"async" rollout (each vmapped over environments and latencies, reused for several latencies), one
+`execute_call` per mode and one `task.step` for the step-by-step references.
+"""
+
+from depthcache_jax import xla_flags  # noqa: E402
+
+xla_flags.configure()  # before any JAX computation
+
+import functools  # noqa: E402
+import json  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from depthcache_jax import latency, models, sim  # noqa: E402
+from depthcache_jax.models.config import tiny_config  # noqa: E402
+from depthcache_jax.rollout import (  # noqa: E402
+    StepRecord,
+    episode_stats,
+    execute_call,
+    fresh_actions,
+    init_clock,
+    instruction_tokens,
+    make_loop_config,
+    rollout,
+    wait_actions,
+)
+
+RESOLUTION = 32
+CALLS = 5
+EXECUTE = 5
+HORIZON = 10
+
+# ---- the latency model (host side, no compile of the loop) ------------------------------------
+
+
+def test_delay_steps_from_each_source():
+    dt = 0.05  # 20 Hz: 50 ms a control step
+    assert int(latency.delay_steps(latency.zero(), 32, dt)) == 0
+    assert int(latency.delay_steps(latency.fixed_steps(3), 32, dt)) == 3
+    # ⌈ms / 50⌉: the first control tick at or after the chunk arrives; an exact multiple is not
+    # rounded up by float error.
+    for ms, steps in [(1.0, 1), (49.9, 1), (50.0, 1), (50.1, 2), (100.0, 2), (120.0, 3)]:
+        assert int(latency.delay_steps(latency.fixed_ms(ms), 32, dt)) == steps, ms
+        assert latency.steps_for_ms(ms, dt) == steps, ms
+    linear = latency.linear(10.0, 2.5)  # 10 + 2.5 · tokens ms
+    assert int(latency.delay_steps(linear, 16, dt)) == 1  # 50 ms
+    assert int(latency.delay_steps(linear, 32, dt)) == 2  # 90 ms
+    assert int(latency.delay_steps(latency.fixed_ms(1e9), 32, dt)) == latency.MAX_DELAY
+
+
+def _sweep():
+    """A hand-made bench_model report: e2e fast rows on the line 4 + 0.03 · L ms, plus noise rows
+    the filters must leave out."""
+    rows = [
+        {"part": "e2e", "runtime": "fast", "horizon": 10, "length": n, "latency_ms": 4 + 0.03 * n}
+        for n in (276, 320, 532, 968)
+    ]
+    rows += [
+        {"part": "e2e", "runtime": "reference", "horizon": 10, "length": 532, "latency_ms": 99.0},
+        {"part": "e2e", "runtime": "fast", "horizon": 50, "length": 532, "latency_ms": 99.0},
+        {"part": "prefix", "runtime": "fast", "horizon": 10, "length": 532, "latency_ms": 99.0},
+    ]
+    return {"meta": {"device": "cpu"}, "rows": rows}
+
+
+def test_fit_tokens_ms_recovers_the_line_of_a_sweep(tmp_path):
+    a, b = latency.fit_tokens_ms(_sweep())
+    np.testing.assert_allclose([a, b], [4.0, 0.03], rtol=1e-9, atol=1e-9)
+    path = tmp_path / "bench_model.json"
+    path.write_text(json.dumps(_sweep()))
+    assert latency.fit_tokens_ms(path) == pytest.approx((a, b))
+    # A loop with 20 text tokens waits a + b (20 + image tokens) ms.
+    lat = latency.linear(a + b * 20, b)
+    assert float(latency.call_ms(lat, 512)) == pytest.approx(4 + 0.03 * 532, rel=1e-6)
+    with pytest.raises(ValueError, match="distinct 'length'.*part='prefix'"):
+        latency.fit_tokens_ms(_sweep(), part="prefix")
+
+
+def test_bench_latency_ms_names_the_compressors():
+    report = {
+        "rows": [{"row": "lean", "policy_ms": 20.6}, {"row": "depthcache", "policy_ms": 18.4}]
+    }
+    assert latency.bench_latency_ms(report) == {"identity": 20.6, "depthcache": 18.4}
+
+
+# ---- what the robot does while it waits (pure selection, then in MJX) -------------------------
+
+
+@pytest.fixture(scope="module")
+def configs():
+    model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
+    make = functools.partial(
+        make_loop_config,
+        "perturb",
+        model,
+        "identity",
+        num_calls=CALLS,
+        resolution=RESOLUTION,
+        episode_calls=2,
+        execute=EXECUTE,
+    )
+    return {mode: make(latency_mode=mode) for mode in ("off", "sync", "async")}
+
+
+def _chunks():
+    previous = jnp.arange(HORIZON * 7, dtype=jnp.float32).reshape(HORIZON, 7) / 100 - 0.3
+    return previous, 0.5 - previous
+
+
+def test_wait_and_fresh_actions_select_the_queue(configs):
+    previous, chunk = _chunks()
+    hold = np.full(7, np.nan)
+    # sync: hold throughout the wait, then the new chunk from its start.
+    queue, start = wait_actions(configs["sync"], previous, 3)
+    assert int(start) == HORIZON and np.isnan(queue[HORIZON]).all()
+    np.testing.assert_array_equal(fresh_actions(configs["sync"], chunk, 4), chunk[:EXECUTE])
+    # async: the previous chunk from the cursor on, the hold action past its end ...
+    queue, start = wait_actions(configs["async"], previous, 8)
+    picked = [queue[min(int(start) + i, HORIZON)] for i in range(4)]
+    np.testing.assert_array_equal(
+        np.stack(picked), np.stack([previous[8], previous[9], hold, hold])
+    )
+    # ... then the new chunk from index d; past its end (d + execute > H) the robot holds.
+    np.testing.assert_array_equal(fresh_actions(configs["async"], chunk, 2), chunk[2:7])
+    late = np.asarray(fresh_actions(configs["async"], chunk, 7))
+    np.testing.assert_array_equal(late[:3], chunk[7:10])
+    assert np.isnan(late[3:]).all()
+
+
+@pytest.fixture(scope="module")
+def step_fn(configs):
+    return jax.jit(configs["off"].task.step)
+
+
+@pytest.fixture(scope="module")
+def start_env(configs):
+    return jax.jit(configs["off"].task.reset)(jax.random.key(3))
+
+
+_execute = jax.jit(execute_call, static_argnums=0)
+
+
+@pytest.mark.parametrize(
+    ("mode", "cursor", "delay", "expected"),
+    [
+        # sync: hold for d, then chunk[0:5].
+        ("sync", 5, 3, ["h", "h", "h", ("c", 0), ("c", 1), ("c", 2), ("c", 3), ("c", 4)]),
+        # async: previous[5:8] while waiting, then chunk[3:8].
+        ("async", 5, 3, [("p", 5), ("p", 6), ("p", 7)] + [("c", i) for i in range(3, 8)]),
+        # async, the previous chunk runs out after 2 steps: hold; chunk[4:9].
+        ("async", 8, 4, [("p", 8), ("p", 9), "h", "h"] + [("c", i) for i in range(4, 9)]),
+    ],
+)
+def test_execute_call_applies_the_wait_then_the_chunk(
+    configs, step_fn, start_env, mode, cursor, delay, expected
+):
+    cfg = configs[mode]
+    previous, chunk = _chunks()
+    clock = init_clock(cfg).replace(cursor=jnp.asarray(cursor, jnp.int32))
+    env, _, clock, used = _execute(cfg, start_env, clock, previous, chunk, 32, delay)
+    assert int(used) == delay
+    # The world ran exactly d + execute control steps ...
+    assert int(env.step) == int(start_env.step) + delay + EXECUTE
+    # ... applying exactly these actions (the step-by-step reference).
+    reference = start_env
+    for which in expected:
+        action = {"h": lambda _: jnp.full(7, jnp.nan), "p": previous.__getitem__}
+        action["c"] = chunk.__getitem__
+        kind, index = (which, 0) if which == "h" else which
+        reference = step_fn(reference, action[kind](index))
+    # The one-step jit and the loop's while/scan round MJX differently (~1e-8); one action off
+    # by the chunks' 0.01 steps would move a set point by 1.5e-4 m.
+    np.testing.assert_allclose(env.data.qpos, reference.data.qpos, atol=1e-6)
+    np.testing.assert_allclose(env.data.ctrl, reference.data.ctrl, atol=1e-6)
+    assert int(clock.cursor) == min((delay if mode == "async" else 0) + EXECUTE, HORIZON)
+
+
+def test_the_push_is_timed_by_the_world(configs, step_fn, start_env):
+    """The push fires after control step PUSH_TIME_S / control_dt, whatever the robot does (here
+    it holds still far from the cube), and moves the cube 2–3 cm."""
+    task = configs["off"].task
+    at = sim.tasks.push_step(task.scene)
+    assert at == round(sim.tasks.PUSH_TIME_S / task.control_dt) == 10
+    env = start_env
+    cube = lambda e: np.asarray(sim.tasks.cube_positions(task.scene, e.data)[e.push_obj, :2])
+    for step in range(1, at + 1):
+        before = cube(env)
+        env = step_fn(env, jnp.full(7, jnp.nan))
+        assert bool(env.pushed) == (step >= at), step
+    assert 0.02 - 1e-3 <= np.linalg.norm(cube(env) - before) <= 0.03 + 1e-3
+
+
+# ---- the whole loop: d = 0 is the frozen world, d > 0 advances the sim, one compile ------------
+
+
+TRACES: dict[str, int] = {}
+
+
+def _counted(mode):
+    def run(cfg, params, text, keys, lats):
+        TRACES[mode] = TRACES.get(mode, 0) + 1  # runs once per trace
+        batched = jax.vmap(rollout, in_axes=(None, None, None, 0, None, 0))
+        return batched(cfg, params, text, keys, None, lats)
+
+    return jax.jit(run, static_argnums=0)
+
+
+_RUN = {mode: _counted(mode) for mode in ("sync", "async")}
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _run_off(cfg, params, text, keys):
+    return jax.vmap(rollout, in_axes=(None, None, None, 0))(cfg, params, text, keys)
+
+
+def _batch(*lats):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *lats)
+
+
+KEYS = (1, 2)
+
+
+@pytest.fixture(scope="module")
+def inputs(configs):
+    cfg = configs["off"]
+    params = models.init_params(cfg.model, jax.random.key(0))
+    text = instruction_tokens(cfg)
+    keys = jnp.stack([jax.random.key(seed) for seed in KEYS])
+    return params, text, keys
+
+
+@pytest.fixture(scope="module")
+def frozen(configs, inputs):
+    return jax.device_get(_run_off(configs["off"], *inputs))
+
+
+# Environment 0 waits 0 steps, environment 1 `SLOW` steps; the second call of each jitted rollout
+# uses a fixed latency in ms and the tokens → ms model instead.
+SLOW = 3
+FIRST = (latency.zero(), latency.fixed_steps(SLOW))
+SECOND = (latency.fixed_ms(120.0), latency.linear(10.0, 2.5))  # 3 and 2 steps on 32 tokens
+SECOND_STEPS = (3, 2)
+
+
+@pytest.fixture(scope="module")
+def delayed(configs, inputs):
+    out = {}
+    for mode, run in _RUN.items():
+        out[mode] = jax.device_get(run(configs[mode], *inputs, _batch(*FIRST)))
+    return out
+
+
+def _data(leaf) -> np.ndarray:
+    """A leaf as comparable numbers (a PRNG key as its key data)."""
+    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+        return np.asarray(jax.random.key_data(leaf))
+    return np.asarray(leaf)
+
+
+def _env(tree, index):
+    return jax.tree.map(lambda x: x[index], tree)
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_zero_latency_is_the_frozen_world_bit_for_bit(frozen, delayed, mode):
+    off_state, off_records = _env(frozen[0], 0), _env(frozen[1], 0)
+    state, records = _env(delayed[mode][0], 0), _env(delayed[mode][1], 0)
+    for name in StepRecord.__dataclass_fields__:
+        np.testing.assert_array_equal(
+            getattr(records, name), getattr(off_records, name), err_msg=name
+        )
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(state), jax.tree_util.tree_leaves(off_state)
+    ):
+        np.testing.assert_array_equal(_data(a), _data(b), err_msg=jax.tree_util.keystr(path))
+    np.testing.assert_array_equal(off_records.sim_step, [5, 10, 5, 10, 5])
+    np.testing.assert_array_equal(off_records.delay, 0)
+
+
+def _steps_per_call(records) -> np.ndarray:
+    """Control steps each call ran (the sim's counter restarts at an episode's reset)."""
+    steps = np.asarray(records.sim_step)
+    starts = np.concatenate([[True], np.asarray(records.done)[:-1]])
+    return np.where(starts, steps, steps - np.roll(steps, 1))
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_latency_advances_the_world_by_d_steps_per_call(configs, delayed, mode):
+    records = _env(delayed[mode][1], 1)  # environment 1: d = SLOW
+    np.testing.assert_array_equal(records.delay, SLOW)
+    np.testing.assert_array_equal(_steps_per_call(records), SLOW + EXECUTE)
+    # The episode's budget is simulated time (2 calls · 5 steps): at 8 steps a call it ends after
+    # the second call (16 >= 10), as without latency, but a 6-step latency would end it after one.
+    np.testing.assert_array_equal(records.done, [False, True, False, True, False])
+    # The push comes at the same simulated time as in the frozen world (step 10), i.e. during the
+    # episode's second call rather than at its end.
+    push = sim.tasks.push_step(configs[mode].task.scene)
+    np.testing.assert_array_equal(records.push_step, [-1, push, -1, push, -1])
+    # The wait changed what happened: the delayed environment differs from the undelayed one.
+    zero = _env(delayed[mode][1], 0)
+    assert not np.array_equal(zero.sim_step, records.sim_step)
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_one_compile_serves_several_latencies(configs, inputs, delayed, mode):
+    assert TRACES[mode] == 1
+    _, records = jax.device_get(_RUN[mode](configs[mode], *inputs, _batch(*SECOND)))
+    assert TRACES[mode] == 1  # fixed ms and the tokens → ms model: no new trace
+    for env, steps in enumerate(SECOND_STEPS):
+        rec = _env(records, env)
+        np.testing.assert_array_equal(rec.delay, steps)
+        np.testing.assert_array_equal(_steps_per_call(rec), steps + EXECUTE)
+
+
+def test_async_and_sync_differ_in_what_the_robot_does(delayed):
+    (sync_state, sync), (async_state, asynchronous) = (
+        (_env(delayed[mode][0], 1), _env(delayed[mode][1], 1)) for mode in ("sync", "async")
+    )
+    np.testing.assert_array_equal(sync.sim_step, asynchronous.sim_step)
+    # The first call sees the same first frame, so it predicts the same chunk (up to the two
+    # programs' rounding); both hold while waiting, nothing being queued yet ...
+    np.testing.assert_allclose(sync.actions[0], asynchronous.actions[0], atol=1e-5)
+    # ... but then async executes chunk[d:d + 5], sync chunk[0:5]: the robots end up elsewhere
+    # (the final state is one call into episode 2, after the same 3-step hold).
+    sync_hand, async_hand = sync_state.env.data.qpos[:3], async_state.env.data.qpos[:3]
+    assert np.abs(sync_hand - async_hand).max() > 1e-4, (sync_hand, async_hand)
+
+
+def test_episode_stats_in_simulated_seconds():
+    never = -1
+    records = StepRecord(
+        num_tokens=np.full(5, 32),
+        kept=np.ones((5, 32), bool),
+        actions=np.zeros((5, HORIZON, 7)),
+        gripper=np.zeros(5),
+        carrying=np.zeros(5, bool),
+        success=np.array([False, False, True, False, False]),
+        done=np.array([False, False, True, False, True]),
+        episode=np.array([0, 0, 0, 1, 1]),
+        reinits=np.zeros(5, np.int32),
+        delay=np.array([2, 2, 2, 3, 3]),
+        sim_step=np.array([7, 14, 21, 8, 16]),
+        push_step=np.array([never, 10, 10, never, 10]),
+        grasp_step=np.array([never, never, 18, never, never]),
+        success_step=np.array([never, never, 20, never, never]),
+    )
+    stats = episode_stats(records, 0.05)
+    np.testing.assert_array_equal(stats["success"], [True, False])
+    np.testing.assert_array_equal(stats["calls"], [3, 2])
+    np.testing.assert_allclose(stats["sim_s"], [1.05, 0.8])
+    np.testing.assert_allclose(stats["completion_s"], [1.0, np.nan])
+    np.testing.assert_allclose(stats["push_s"], [0.5, 0.5])
+    np.testing.assert_allclose(stats["recovery_s"], [0.4, np.nan])
+    np.testing.assert_allclose(stats["mean_delay"], [2, 3])
+
+
+def test_a_latency_needs_a_latency_mode(configs, inputs):
+    params, text, keys = inputs
+    with pytest.raises(ValueError, match="latency_mode is 'off'"):
+        jax.eval_shape(
+            lambda: rollout(configs["off"], params, text, keys[0], lat=latency.fixed_steps(1))
+        )
+    with pytest.raises(ValueError, match="latency_mode"):
+        make_loop_config("perturb", configs["off"].model, "identity", latency_mode="later")
+
+
+# ---- the main job's --latency -------------------------------------------------------------------
+
+
+def test_latency_flag_parses_off_measured_or_ms():
+    from depthcache_jax.cli import build_parser, parse_latency
+
+    assert parse_latency("off") is None and parse_latency("measured") == "measured"
+    assert parse_latency("150") == 150.0 and parse_latency("0") == 0.0
+    for bad in ("-5", "fast", "inf", "nan"):
+        with pytest.raises(SystemExit, match="--latency expects"):
+            parse_latency(bad)
+    args = build_parser().parse_args([])
+    assert args.latency == "off" and args.latency_mode == "sync"  # off by default
+
+
+def test_main_job_runs_the_loop_with_a_latency(tmp_path, capsys):
+    """``--latency 120`` on perturb: 3 steps a call (120 ms at 50 ms a step), said and tabled."""
+    from depthcache_jax.cli import main
+
+    args = ["--model", "tiny", "--sim-resolution", "32", "--episodes", "1", "--max-steps", "16"]
+    args += ["--task", "perturb", "--compressors", "identity", "--latency", "120"]
+    code = main([*args, "--out", str(tmp_path), "--no-progress", "--no-video"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "latency: the world keeps going for 120 ms a call (sync" in printed
+    for column in ("wait steps/call", "calls/episode", "sim s/episode", "recovery s"):
+        assert column in printed, column
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["latency"] == 120.0 and summary["latency_mode"] == "sync"
+    sim_summary = summary["compressors"]["identity"]["sim"]
+    assert sim_summary["wait_steps_mean"] == 3.0
+    # The episode's budget: ⌈16 / 5⌉ = 4 calls of the frozen world, 20 steps of simulated time;
+    # at 3 + 5 steps a call it ends after 3 calls, at 24 steps (1.2 s).
+    assert summary["compressors"]["identity"]["calls"] == 3
+    assert sim_summary["episode_s"] == [1.2]
