@@ -1,7 +1,9 @@
-"""The README's Python blocks run, so the documented examples cannot drift from the code.
+"""The Python blocks of the README and of docs/*.md run, so the documented examples cannot drift.
 
-Every ```python block of README.md is executed in a fresh namespace with the README's own text; a
-block in a new section runs as written too. One substitution, so CI stays fast on a 2-core CPU, is
+Every ```python block of README.md and of each page under docs/ is executed in a fresh namespace
+with the page's own text; a block in a new section (or a new page) runs as written too. A block is
+found by its section heading (``## ...``) wherever it lives, so a section can move between the
+README and docs/ without touching this file. One substitution, so CI stays fast on a 2-core CPU, is
 documented here:
 
 * "The closed loop as a function" compiles and runs the whole closed loop (render → encode →
@@ -31,40 +33,77 @@ import re
 import numpy as np
 import pytest
 
-README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+DOCS = sorted((ROOT / "docs").glob("*.md"))
+#: The README stays one screen's depth: what it is, the commands, the quickstart, the main job,
+#: serving in one block, one results table, the layout; the rest is in docs/ (issue 27).
+README_MAX_LINES = 200
 
 
-def python_blocks() -> list[tuple[str, int, str]]:
-    """``(section heading, line number, code)`` of every ```python block, in README order."""
-    text = README.read_text()
+def python_blocks(path: pathlib.Path) -> list[tuple[str, int, str, str]]:
+    """``(section heading, line number, code, file)`` of every ```python block, in page order."""
+    text = path.read_text()
     blocks, section = [], ""
     for match in re.finditer(r"^## ([^\n]+)$|^```python\n(.*?)^```", text, re.M | re.S):
         if match.group(1) is not None:
             section = match.group(1).strip()
         else:
             line = text[: match.start()].count("\n") + 2
-            blocks.append((section, line, match.group(2)))
+            blocks.append((section, line, match.group(2), str(path.relative_to(ROOT))))
     return blocks
 
 
-BLOCKS = python_blocks()
-SECTIONS = sorted({section for section, _, _ in BLOCKS})
+BLOCKS = [block for path in (README, *DOCS) for block in python_blocks(path)]
+SECTIONS = sorted({section for section, *_ in BLOCKS})
 
 
-def run_block(section: str, line: int, code: str) -> dict:
+def find_block(prefix: str) -> tuple[str, int, str, str]:
+    """The one block whose section heading starts with ``prefix``, in the README or docs/."""
+    (block,) = [b for b in BLOCKS if b[0].startswith(prefix)]
+    return block
+
+
+def run_block(section: str, line: int, code: str, file: str = "README.md") -> dict:
     namespace: dict = {"__name__": f"readme_{line}"}
-    exec(compile(code, f"{README}:{line}", "exec"), namespace)
+    exec(compile(code, f"{ROOT / file}:{line}", "exec"), namespace)
     return namespace
 
 
 def test_readme_has_the_documented_blocks():
     assert {"Quickstart", "The closed loop as a function"} <= set(SECTIONS), SECTIONS
-    assert any(section.startswith("The model") for section in SECTIONS), SECTIONS
+    assert any(section.startswith("The model: pi0.5") for section in SECTIONS), SECTIONS
+
+
+def test_readme_stays_short_and_keeps_ci_s_commands():
+    lines = README.read_text().splitlines()
+    assert len(lines) <= README_MAX_LINES, f"README.md: {len(lines)} lines; move detail to docs/"
+    # .ci/run runs the README's test command: the two must stay identical
+    ci_command = pathlib.Path(ROOT / ".ci" / "run").read_text().strip().splitlines()[-1]
+    assert ci_command == ".venv/bin/python -m pytest"
+    assert any(line.endswith("&& " + ci_command) for line in lines[:10]), lines[:10]
+
+
+def test_every_docs_page_opens_with_what_it_is_for():
+    for page in DOCS:
+        lines = page.read_text().splitlines()
+        assert lines[0].startswith("# "), f"{page.name}: starts with a '# Title' line"
+        opening = lines[2] if len(lines) > 2 and lines[1] == "" else ""
+        assert opening.strip() and not opening.startswith("#"), (
+            f"{page.name}: the title, a blank line, then one line saying what the page is for"
+        )
+
+
+def test_relative_links_resolve():
+    for page in (README, *DOCS, ROOT / "experiments" / "results" / "README.md"):
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" in target or target.startswith("mailto:"):
+                continue
+            assert (page.parent / target).exists(), f"{page.relative_to(ROOT)}: {target} missing"
 
 
 def test_quickstart_runs_as_written():
-    (block,) = [b for b in BLOCKS if b[0] == "Quickstart"]
-    namespace = run_block(*block)
+    namespace = run_block(*find_block("Quickstart"))
     reduced, capacity = namespace["reduced"], namespace["capacity"]
     # The bucket holds every valid token: nothing was folded into the last slot.
     count = int(reduced.num_tokens)
@@ -78,8 +117,7 @@ def test_quickstart_runs_as_written():
 
 
 def test_model_block_runs_on_the_tiny_config():
-    (block,) = [b for b in BLOCKS if b[0].startswith("The model")]
-    namespace = run_block(*block)
+    namespace = run_block(*find_block("The model: pi0.5"))
     config = namespace["config"]
     assert config.name == "tiny"
     tokens_per_camera = config.tokens_per_camera
@@ -106,8 +144,7 @@ def test_closed_loop_block_runs_with_the_tiny_policy(monkeypatch):
         "make_loop_config",
         functools.partial(rollout.make_loop_config, max_steps=10),
     )
-    (block,) = [b for b in BLOCKS if b[0] == "The closed loop as a function"]
-    namespace = run_block(*block)
+    namespace = run_block(*find_block("The closed loop as a function"))
     records = namespace["records"]
     calls = namespace["cfg"].num_calls
     assert namespace["cfg"].model is tiny and calls == 2  # 10 steps, 5 actions per call
@@ -141,8 +178,7 @@ def test_serve_client_block_runs_against_the_served_tiny_policy():
         if in_ci():
             raise RuntimeError(f"CI=true but {reason}")
         pytest.skip(reason)
-    (block,) = [b for b in BLOCKS if b[0].startswith("Serve an openpi checkpoint")]
-    _, _, code = block
+    _, _, code, _ = find_block("Serve an openpi checkpoint")
     assert "port=8000" in code
     server = serve.PolicyServer(tiny_policy(), "127.0.0.1", 0).start()
     try:
@@ -158,12 +194,12 @@ def test_serve_client_block_runs_against_the_served_tiny_policy():
     assert shape == [10, 7] and finite
 
 
-COVERED = ("Quickstart", "The model", "The closed loop as a function", "Serve an openpi")
+COVERED = ("Quickstart", "The model: pi0.5", "The closed loop as a function", "Serve an openpi")
 OTHERS = [block for block in BLOCKS if not block[0].startswith(COVERED)]
 
 
-@pytest.mark.parametrize("block", OTHERS, ids=[f"line{line}" for _, line, _ in OTHERS])
+@pytest.mark.parametrize("block", OTHERS, ids=[f"{file}:{line}" for _, line, _, file in OTHERS])
 def test_every_other_block_runs_as_written(block):
-    """A new README block runs as written too; one that cannot run in CI needs a documented
-    substitution above."""
+    """A new README or docs/ block runs as written too; one that cannot run in CI needs a
+    documented substitution above."""
     run_block(*block)
