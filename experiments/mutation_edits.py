@@ -323,6 +323,7 @@ EDITS = [
         "restore = excluded & (assignment == index) & (stand_in < num) & still_rep",
         "restore = excluded & (assignment == index) & (stand_in < num)",
         "restore without the still-representative check",
+        equivalent="where the stand-in merged into another group no patch of the merged topology points to it, so relabelling it moves nothing",
     ),
     Edit(
         "sanitize",
@@ -724,7 +725,7 @@ TESTS = {
         "tests/test_models_pi05_fastv.py",
     ],
     "loss": ["tests/test_models_loss.py", "tests/test_numerics_reference.py"],
-    "sanitize": ["tests/test_sanitize.py"],
+    "sanitize": ["tests/test_sanitize.py", "tests/test_sanitize_values.py"],
     "sharding": ["tests/test_helpers_values.py", "tests/test_sharding.py"],
     "compact": ["tests/test_helpers_values.py", "tests/test_compact.py"],
     "deploy": ["tests/test_deploy.py"],
