@@ -125,6 +125,7 @@ EDITS = [
         "top = jnp.sort(jax.lax.top_k(scores, prune.keep)[1], axis=1)",
         "top = jax.lax.top_k(scores, prune.keep)[1]",
         "FastV kept tokens not in their original order",
+        equivalent="the prefix attention is bidirectional and every kept token carries its own position id, mask and bias: the order changes only the order of float sums",
     ),
     Edit(
         "fast",
@@ -858,7 +859,7 @@ def _summary(rows):
             row["module"], dict(edits=0, killed=0, equivalent=0, survived=0, other=0)
         )
         entry["edits"] += 1
-        if row["status"] in ("killed", "timeout"):
+        if row["status"] == "killed":
             entry["killed"] += 1
         elif row["status"] == "survived" and row["equivalent"]:
             entry["equivalent"] += 1
@@ -891,7 +892,8 @@ def _write(out: pathlib.Path, rows, commit, argv, runs=None) -> None:
         f"date: {meta['date']}.",
         "",
         "Each edit ran its module's test files (`pytest -x -n 0`) in a scratch worktree of the "
-        "commit. A timeout counts as killed.",
+        "commit. A timeout is counted neither killed nor survived (`other`): it is rerun with a "
+        "longer timeout or judged by hand.",
         "",
         *(
             [
@@ -904,13 +906,14 @@ def _write(out: pathlib.Path, rows, commit, argv, runs=None) -> None:
             if runs
             else []
         ),
-        "| module | edits | killed | survived (not equivalent) | equivalent | kill rate (non-equivalent) |",
-        "|---|---|---|---|---|---|",
+        "| module | edits | killed | survived (not equivalent) | equivalent | timed out | "
+        "kill rate (non-equivalent) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for module, entry in summary.items():
         rate = "n/a" if entry["kill_rate"] is None else f"{100 * entry['kill_rate']:.0f} %"
         lines.append(f"| {module} | {entry['edits']} | {entry['killed']} | {entry['survived']} | "
-                     f"{entry['equivalent']} | {rate} |")  # fmt: skip
+                     f"{entry['equivalent']} | {entry['other']} | {rate} |")  # fmt: skip
     lines += ["", "| module | edit | status | s | detail |", "|---|---|---|---|---|"]
     for row in rows:
         status = row["status"] + (
