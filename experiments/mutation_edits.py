@@ -796,6 +796,8 @@ def main(argv=None) -> None:
                 raise SystemExit(f"the copy is not what gets imported: {check}")
             for module in modules:
                 files = TESTS[module]
+                if args.tests:
+                    files = [f for f in files if f in args.tests]
                 if not args.no_baseline:
                     status, seconds, detail = _pytest(copy, files, args.timeout * 2)
                     print(f"[{module}] baseline: {status} ({seconds:.0f} s) {detail}", flush=True)
