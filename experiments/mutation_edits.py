@@ -772,6 +772,9 @@ def main(argv=None) -> None:
         "--select", action="append", default=[], help="only the edits of these notes"
     )
     parser.add_argument(
+        "--tests", action="append", help="run these of the module's test files instead (a rerun)"
+    )
+    parser.add_argument(
         "--merge",
         nargs="+",
         help="combine earlier runs' .json (later files win per edit) into --out",
