@@ -231,17 +231,15 @@ class TaskSpec:
       plan_obj: ``[3]`` int32 cube index per stage (``-1`` unused).
       plan_dest: ``[3]`` int32 destination per stage (``-1`` bin, ``k`` on cube ``k``).
       perturb: bool, the one-off push is armed.
-      episode_calls: int32 model calls per episode before a forced reset.
-      episode_steps: int32 control steps of simulated time per episode before a forced reset
-        (``episode_calls · execute``: the same budget while the world waits for the model, fewer
-        calls when each call also costs a latency).
+      episode_calls: int32 model calls per episode before a forced reset; with a latency
+        (``LoopConfig.latency_mode``) also at most ``episode_calls · execute`` control steps of
+        simulated time (the frozen loop's episode length), so a slower model gets fewer calls.
     """
 
     plan_obj: jax.Array
     plan_dest: jax.Array
     perturb: jax.Array
     episode_calls: jax.Array
-    episode_steps: jax.Array
 
 
 def loop_task(cfg: LoopConfig, task=None):
@@ -278,8 +276,8 @@ def loop_task(cfg: LoopConfig, task=None):
 def task_spec(cfg: LoopConfig, task=None) -> TaskSpec:
     """The `TaskSpec` of ``task`` (`loop_task`: a `sim.Task`, a task name, or None for
     ``cfg.task``) in the loop of ``cfg``: its episode lasts ``⌈task.max_steps / cfg.execute⌉``
-    calls (``cfg.episode_calls`` when set) and at most that many times ``cfg.execute`` control
-    steps of simulated time.
+    calls (``cfg.episode_calls`` when set; with a latency, at most that many times
+    ``cfg.execute`` control steps of simulated time).
 
     Raises:
       ValueError: from `loop_task`, for a task the loop cannot render.
@@ -291,7 +289,6 @@ def task_spec(cfg: LoopConfig, task=None) -> TaskSpec:
         plan_dest=jnp.asarray(task.plan_dest, jnp.int32),
         perturb=jnp.asarray(task.perturb, bool),
         episode_calls=jnp.asarray(calls, jnp.int32),
-        episode_steps=jnp.asarray(calls * cfg.execute, jnp.int32),
     )
 
 
@@ -640,12 +637,15 @@ def advance(
     """Book-keeping after a call: the record and the auto-reset ``where(done, fresh, current)``.
 
     ``clock`` and ``delay`` are `execute_call`'s (default: the loop's clock, no delay). The
-    episode ends on success, after ``episode_calls`` calls or once the sim ran ``episode_steps``.
+    episode ends on success, after ``episode_calls`` calls or, with a latency, once the sim ran
+    ``episode_calls · execute`` control steps (`TaskSpec`).
     """
     clock = loop.clock if clock is None else clock
     delay = jnp.zeros((), jnp.int32) if delay is None else jnp.asarray(delay, jnp.int32)
     call = loop.call + 1
-    done = success | (call >= loop.task.episode_calls) | (env.step >= loop.task.episode_steps)
+    done = success | (call >= loop.task.episode_calls)
+    if cfg.latency_mode != "off":  # the frozen loop's budget in simulated time
+        done = done | (env.step >= loop.task.episode_calls * cfg.execute)
     total = loop.total_calls + 1
     current = loop.replace(
         env=env,
