@@ -64,6 +64,27 @@ def test_time_is_beta_one_and_a_half_one_squeezed_into_0001_1(recorded):
     assert abs(time.mean() - (0.6 * 0.999 + 0.001)) < 4 * math.sqrt(0.04 * 0.999**2 / count)
 
 
+def test_time_is_an_exact_squeeze_of_the_beta_draw_on_its_own_key(recorded, monkeypatch):
+    """The Beta(1.5, 1) draw, whatever it is, maps to ``0.999·b + 0.001`` (never below 0.001),
+    and noise and time come from different keys (independent draws)."""
+    keys = {}
+
+    def beta(key, a, b, shape):
+        keys["time"], keys["ab"] = np.asarray(jax.random.key_data(key)), (a, b)
+        return jnp.asarray([0.0, 0.5, 1.0])[: shape[0]]
+
+    def normal(key, shape, dtype=jnp.float32):
+        keys["noise"] = np.asarray(jax.random.key_data(key))
+        return jnp.ones(shape, dtype)
+
+    monkeypatch.setattr(jax.random, "beta", beta)
+    monkeypatch.setattr(jax.random, "normal", normal)
+    _loss(np.zeros((3, 1, 2), np.float32))
+    np.testing.assert_allclose(recorded["time"], [0.001, 0.5005, 1.0], rtol=1e-6)
+    assert keys["ab"] == (1.5, 1.0)
+    assert not np.array_equal(keys["time"], keys["noise"])
+
+
 def test_noise_is_standard_normal_and_x_t_interpolates_it(recorded):
     actions = np.full((2000, 2, 3), 0.25, np.float32)
     _loss(actions, key=3)
