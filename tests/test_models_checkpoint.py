@@ -119,3 +119,33 @@ def test_shipped_checkpoint_needs_params_and_its_run_record(tmp_path):
     assert shipped_checkpoint("policy_cpu", "sort", root=tmp_path) == folder
     assert shipped_checkpoint("policy_cpu", "stack", root=tmp_path) is None
     assert shipped_checkpoint("policy_small", root=tmp_path) is None
+
+
+def test_the_shipped_cpu_policy_loads_for_every_task_without_a_flag():
+    """The committed `policy_cpu` checkpoint: found for every task, restored against its config's
+    tree (every key and shape checked), and what the main job runs when no --checkpoint is given."""
+    import argparse
+    import json
+
+    from depthcache_jax import sim
+    from depthcache_jax.cli import _policy
+    from depthcache_jax.models.checkpoint import SHIPPED_DIR, shipped_checkpoint
+
+    folder = shipped_checkpoint("policy_cpu")
+    assert folder == SHIPPED_DIR / "policy_cpu"
+    info = json.loads((folder / "policy.json").read_text())
+    assert info["config"] == "policy_cpu" and set(info["tasks"]) == set(sim.TASK_NAMES)
+    config = models.get_config("policy_cpu")
+    params = models.load_openpi_params(folder, config)
+    assert models.count_params(params) == 349_568
+    for task in sim.TASK_NAMES:
+        args = argparse.Namespace(
+            model="policy_cpu", task=task, checkpoint=None, random_weights=False, execute=None,
+            seed=0,
+        )  # fmt: skip
+        model, loaded, note = _policy(args)
+        assert model == config and note == f"trained checkpoint {folder}"
+        assert args.execute == info["execute"]  # the receding horizon it was trained with
+        np.testing.assert_array_equal(
+            loaded["action_out_proj"]["kernel"], params["action_out_proj"]["kernel"]
+        )
