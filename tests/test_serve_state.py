@@ -16,7 +16,18 @@ from serve_helpers import norm_stats, tiny_policy
 
 from depthcache_jax import models
 from depthcache_jax.models.normalize import unnormalize
+from depthcache_jax.serve import observation
 from depthcache_jax.serve import policy as policy_module
+
+
+def test_a_flag_is_a_bool_or_0_or_1_only():
+    assert observation.to_flag("carrying", True) is True
+    assert observation.to_flag("carrying", 0) is False
+    assert observation.to_flag("reset", np.asarray(1)) is True
+    assert observation.to_flag("reset", np.bool_(False)) is False
+    for bad in (2, -1, "yes", 1.0, np.asarray([True])):
+        with pytest.raises(observation.ObservationError, match="carrying: expected a bool"):
+            observation.to_flag("carrying", bad)
 
 
 @pytest.fixture(scope="module")
