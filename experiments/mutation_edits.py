@@ -717,6 +717,14 @@ EDITS = [
     ),
 ]
 
+#: Timed-out edits judged by hand (reproduced outside the run): the verdict written out.
+JUDGED = {
+    ("fast", "suffix probabilities not cast to bf16"): (
+        "timed out; passes by hand: bf16 gap 0.150 % against 0.139 % unedited (tolerance 0.18 %), "
+        "and in float32 the cast is a no-op"
+    ),
+}
+
 #: The test files of each module, fastest first (``-x`` stops at the first failure).
 TESTS = {
     "fast": [
@@ -848,6 +856,13 @@ def _merge(out: pathlib.Path, files: list[pathlib.Path], argv) -> None:
             first.setdefault(key, row["status"])
             latest[key] = dict(row, commit=run["commit"])
     order = {(e.module, e.note): i for i, e in enumerate(EDITS)}
+    current = {(e.module, e.note): e for e in EDITS}
+    for key, row in latest.items():
+        if key in current:  # a survivor judged after its run: the reason as the list has it now
+            row["equivalent"] = current[key].equivalent
+        if row["status"] == "timeout" and (row["equivalent"] or key in JUDGED):
+            row["status"], row["first_status"] = "survived", "timeout"
+            row["detail"] = row["equivalent"] and "timed out; judged equivalent" or JUDGED[key]
     rows = []
     for key in sorted(latest, key=lambda k: order.get(k, len(order))):
         row = latest[key]
