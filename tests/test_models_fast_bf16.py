@@ -20,12 +20,8 @@ import pytest
 from models_reference import random_params
 
 from depthcache_jax import models
+from depthcache_jax.models import common as shared  # the helpers both runtimes share
 from depthcache_jax.models import fast, gemma
-
-try:  # the helpers' home below both runtimes
-    from depthcache_jax.models import common as shared
-except ImportError:  # before the split, they lived in pi05
-    from depthcache_jax.models import pi05 as shared
 
 FAST = models.get_config("tiny").replace(dtype="bfloat16")
 REFERENCE = FAST.replace(runtime="reference")

@@ -14,14 +14,10 @@ import pytest
 from PIL import Image
 
 from depthcache_jax import models
+from depthcache_jax.models import common as shared  # the helpers both runtimes share
 from depthcache_jax.models import fast, gemma
 from depthcache_jax.models.normalize import NormStats, normalize, unnormalize
 from depthcache_jax.serve import observation
-
-try:  # the helpers' home below both runtimes
-    from depthcache_jax.models import common as shared
-except ImportError:  # before the split, they lived in pi05
-    from depthcache_jax.models import pi05 as shared
 
 CONFIG = models.get_config("tiny")
 RNG = np.random.default_rng(0)
