@@ -729,6 +729,7 @@ JUDGED = {
 TESTS = {
     "fast": [
         "tests/test_numerics_reference.py",
+        "tests/test_models_fast_siglip.py",
         "tests/test_models_fast_bf16.py",
         "tests/test_models_fast.py",
         "tests/test_models_pi05_fastv.py",
