@@ -175,7 +175,9 @@ def teleport_target(cfg, loop, key, index):
 def reset_episode(cfg, loop):
     """An operator reset: the next episode's fresh scene and compressor state, now (the same
     fresh state the loop's auto-reset builds)."""
-    return rollout._fresh(cfg, loop.key, loop.episode + 1, loop.total_calls, loop.task)
+    return rollout._fresh(
+        cfg, loop.key, loop.episode + 1, loop.total_calls, loop.task, loop.clock.latency
+    )
 
 
 # ---- the run --------------------------------------------------------------------------------------
