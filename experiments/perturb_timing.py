@@ -51,13 +51,7 @@ def _near_perturb(scene, state):
     pos = tasks.cube_positions(scene, data)[state.push_obj]
     near = jnp.linalg.norm(data.qpos[0:2] - pos[:2]) < NEAR_XY
     fire = ~state.pushed & near & (state.step >= 2)
-    adr = jnp.asarray(scene.cube_qpos_adr)[state.push_obj]
-    vadr = jnp.asarray(scene.cube_qvel_adr)[state.push_obj]
-    new_xy = jax.lax.dynamic_slice(data.qpos, (adr,), (2,)) + state.push_vec
-    qpos = jnp.where(fire, jax.lax.dynamic_update_slice(data.qpos, new_xy, (adr,)), data.qpos)
-    zero_v = jax.lax.dynamic_update_slice(data.qvel, jnp.zeros(6, data.qvel.dtype), (vadr,))
-    qvel = jnp.where(fire, zero_v, data.qvel)
-    return state.replace(data=data.replace(qpos=qpos, qvel=qvel), pushed=state.pushed | fire)
+    return tasks.apply_push(scene, state, fire)
 
 
 def _policy(span):

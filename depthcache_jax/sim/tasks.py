@@ -239,8 +239,12 @@ def push_step(scene: Scene) -> int:
 
 def _perturb(scene: Scene, state: EnvState) -> EnvState:
     """Fire the one-off push at `PUSH_TIME_S` of simulated time (a no-op once ``pushed``)."""
+    return apply_push(scene, state, ~state.pushed & (state.step >= push_step(scene)))
+
+
+def apply_push(scene: Scene, state: EnvState, fire: jax.Array) -> EnvState:
+    """Where ``fire``: move the pushed cube by ``push_vec`` (at rest) and mark the push done."""
     data = state.data
-    fire = ~state.pushed & (state.step >= push_step(scene))
     adr = jnp.asarray(scene.cube_qpos_adr)[state.push_obj]
     vadr = jnp.asarray(scene.cube_qvel_adr)[state.push_obj]
     new_xy = jax.lax.dynamic_slice(data.qpos, (adr,), (2,)) + state.push_vec
