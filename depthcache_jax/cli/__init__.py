@@ -393,7 +393,7 @@ def default_checkpoint(model_name: str, task: str, package_dir=None):
 
     from depthcache_jax.models.checkpoint import shipped_checkpoint
 
-    package_dir = pathlib.Path(package_dir or pathlib.Path(__file__).resolve().parent)
+    package_dir = pathlib.Path(package_dir or pathlib.Path(__file__).resolve().parents[1])
     shipped = shipped_checkpoint(model_name, task, package_dir / "checkpoints")
     if shipped is not None:
         return shipped
