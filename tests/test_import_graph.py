@@ -236,7 +236,7 @@ def test_the_checks_catch_a_circle_and_an_upward_import():
 
 def test_graph_has_no_circle():
     graph = build_graph()
-    assert "models.fast" in graph and "cli" in graph  # the package was found and read
+    assert "models.fast" in graph and "cli.__init__" in graph  # the package was found and read
     found = cycles(graph)
     assert not found, "import circles:\n" + "\n".join(" <-> ".join(c) for c in found)
 
