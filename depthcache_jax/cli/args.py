@@ -24,7 +24,16 @@ def build_parser() -> argparse.ArgumentParser:
         description="DepthCache in JAX: run the compressor and write the token map, plot and video.",
         formatter_class=_HelpFormatter,
     )
-    common = parser.add_argument_group("both modes")
+    _add_common_flags(parser.add_argument_group("both modes"))
+    loop = parser.add_argument_group("closed loop (default mode)")
+    _add_policy_flags(loop)
+    _add_episode_flags(loop)
+    _add_synthetic_flags(parser.add_argument_group("--synthetic mode only"))
+    return parser
+
+
+def _add_common_flags(common) -> None:
+    """``--synthetic`` itself and the flags both modes read: seed, output directory, video, bar."""
     common.add_argument(
         "--synthetic",
         action="store_true",
@@ -34,7 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--out", default="out", help="output directory (created)")
     common.add_argument("--no-video", action="store_true", help="skip the animated GIF")
     common.add_argument("--no-progress", action="store_true", help="no progress bar")
-    loop = parser.add_argument_group("closed loop (default mode)")
+
+
+def _add_policy_flags(loop) -> None:
+    """What the closed loop runs: task, episodes, compressors (and ``--set`` overrides), policy
+    config and its weights."""
     loop.add_argument("--task", default="pick_place", help="sim task (pick_place, stack, ...)")
     loop.add_argument("--episodes", type=int, default=2, help="episodes per compressor")
     loop.add_argument(
@@ -67,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a compressor config field (Python literal) wherever the field exists, "
         "e.g. --set edge_threshold=0.3 --set warmup_frames=3; repeatable",
     )
+
+
+def _add_episode_flags(loop) -> None:
+    """How an episode runs: actions per call, steps, render size and the latency the world sees."""
     loop.add_argument(
         "--execute",
         type=int,
@@ -97,13 +114,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="while waiting the robot holds still (sync, openpi's LIBERO runner) or keeps "
         "executing the previous chunk (async, as deployed robots)",
     )
-    synthetic = parser.add_argument_group("--synthetic mode only")
+
+
+def _add_synthetic_flags(synthetic) -> None:
+    """The synthetic scene's episode and layout (``--synthetic`` only)."""
     synthetic.add_argument("--steps", type=int, default=60, help="steps per episode")
     synthetic.add_argument("--every", type=int, default=5, help="print every k-th step")
     synthetic.add_argument("--grid", type=int, default=16, help="patch grid per view (grid x grid)")
     synthetic.add_argument("--resolution", type=int, default=224, help="depth/image resolution")
     synthetic.add_argument("--token-dim", type=int, default=2048, help="token width D")
-    return parser
 
 
 def parse_latency(value: str) -> float | str | None:
