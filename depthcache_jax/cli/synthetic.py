@@ -1,17 +1,20 @@
 """``--synthetic``: the DepthCache compressor alone over the synthetic moving tabletop scene
-(`depthcache_jax.synthetic`), no model and no simulator (`run_synthetic`)."""
+(`depthcache_jax.synthetic`), no model and no simulator (`run_synthetic`).
+
+The run in its steps: `_run_episode` (compile, then one compressor step per frame, timed),
+`_summary` (what ``summary.json`` holds) and `_save_figures`; `depthcache_jax.cli.report` prints.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
 import numpy as np
 
-from depthcache_jax.cli.report import format_table
+from depthcache_jax.cli import report
 
 
 def _layout(args):
@@ -27,91 +30,94 @@ def run_synthetic(args: argparse.Namespace) -> dict:
       the summary dict that is also written to ``<out>/summary.json``.
     """
     import jax
+
+    from depthcache_jax.synthetic import SceneConfig
+
+    cfg, scene = _layout(args), SceneConfig()
+    print(
+        f"DepthCache over the synthetic tabletop scene: {len(cfg.views)} views x "
+        f"{cfg.views[0].num_patches} patches x {cfg.views[0].token_dim} = {cfg.num_tokens} tokens, "
+        f"{args.steps} steps, device {jax.devices()[0].device_kind} ({jax.default_backend()})"
+    )
+    records, state, compile_s = _run_episode(args, cfg, scene)
+    report.print_synthetic_steps(records, args.every)
+    summary = _summary(args, cfg, records, state, compile_s)
+    report.print_synthetic_summary(summary)
+    os.makedirs(args.out, exist_ok=True)
+    summary["files"] = _save_figures(args, cfg, scene, records)
+    report.write_summary(args.out, summary)
+    return summary
+
+
+def _run_episode(args, cfg, scene):
+    """Compiles the compressor step, then runs it over ``args.steps`` frames.
+
+    Returns:
+      ``(records, final state, compile seconds)``: one `_record` per step; the steps drawn later
+      (every step for the GIF, else the last) also keep their ``_reduced`` and ``_state``.
+    """
+    import jax
     from tqdm.auto import tqdm
 
-    from depthcache_jax import init, step, viz
-    from depthcache_jax.synthetic import SceneConfig, synthetic_frame, synthetic_images
-    from depthcache_jax.types import AUX_MERGE, WARMUP
+    from depthcache_jax import init, step
+    from depthcache_jax.synthetic import synthetic_frame
 
-    cfg = _layout(args)
-    scene = SceneConfig()
     key = jax.random.key(args.seed)
-    total = cfg.num_tokens
     make_frame = jax.jit(synthetic_frame, static_argnums=(0, 3))
     compress = jax.jit(step, static_argnums=0)
     state = init(cfg)
-
-    print(
-        f"DepthCache over the synthetic tabletop scene: {len(cfg.views)} views x "
-        f"{cfg.views[0].num_patches} patches x {cfg.views[0].token_dim} = {total} tokens, "
-        f"{args.steps} steps, device {jax.devices()[0].device_kind} ({jax.default_backend()})"
-    )
-    rows, records, millis = [], [], []
     compile_start = time.perf_counter()
     frame = make_frame(cfg, key, 0, scene)
     compress.lower(cfg, state, frame).compile()
     compile_s = time.perf_counter() - compile_start
     keep_for_video = not args.no_video
-    restores_before, reinits_before = 0, 0
+    records, counts_before = [], (0, 0)
     for t in tqdm(range(args.steps), desc="compressor", disable=args.no_progress, file=sys.stderr):
         frame = make_frame(cfg, key, t, scene)
         jax.block_until_ready(frame)
         start = time.perf_counter()
         reduced, state = compress(cfg, state, frame)
         jax.block_until_ready((reduced, state))
-        millis.append((time.perf_counter() - start) * 1e3)
-        count = int(reduced.num_tokens)
-        restores, reinits = int(state.restore_count), int(state.reinit_count)
-        record = {
-            "step": t,
-            "tokens": count,
-            "rho": count / total,
-            "ms": millis[-1],
-            "phase": "warmup" if int(state.phase) == WARMUP else "merging",
-            "wrist": "merge" if int(state.aux_mode) == AUX_MERGE else "full",
-            "restore": restores > restores_before,
-            "reinit": reinits > reinits_before,
-            "protected": int(state.protected.sum()),
-            "carrying": bool(frame.carrying),
-        }
-        restores_before, reinits_before = restores, reinits
-        records.append(record)
+        millis = (time.perf_counter() - start) * 1e3
+        records.append(_record(cfg, t, millis, frame, reduced, state, counts_before))
+        counts_before = (int(state.restore_count), int(state.reinit_count))
         if keep_for_video or t == args.steps - 1:
-            record["_reduced"] = jax.device_get(reduced)
-            record["_state"] = jax.device_get(state)
-        if (
-            t % max(args.every, 1) == 0
-            or t == args.steps - 1
-            or record["restore"]
-            or record["reinit"]
-        ):
-            rows.append(
-                {
-                    **record,
-                    "rho": f"{record['rho']:.3f}",
-                    "ms": f"{record['ms']:.2f}",
-                    "restore": "yes" if record["restore"] else "",
-                    "reinit": "yes" if record["reinit"] else "",
-                    "carrying": "yes" if record["carrying"] else "",
-                }
-            )
-    columns = [
-        ("step", "step"),
-        ("tokens", "tokens"),
-        ("rho", "rho"),
-        ("ms", "ms/step"),
-        ("phase", "phase"),
-        ("wrist", "wrist"),
-        ("protected", "protected"),
-        ("carrying", "carrying"),
-        ("restore", "restore"),
-        ("reinit", "re-init"),
-    ]
-    print(format_table(rows, columns))
+            records[-1]["_reduced"] = jax.device_get(reduced)
+            records[-1]["_state"] = jax.device_get(state)
+    return records, state, compile_s
 
+
+def _record(cfg, t, millis, frame, reduced, state, counts_before) -> dict:
+    """One step's row: tokens, ρ, time, phase, wrist mode, and whether a restore or a
+    re-initialization happened in it (``counts_before``: the two counters before the step)."""
+    from depthcache_jax.types import AUX_MERGE, WARMUP
+
+    count = int(reduced.num_tokens)
+    restores, reinits = int(state.restore_count), int(state.reinit_count)
+    return {
+        "step": t,
+        "tokens": count,
+        "rho": count / cfg.num_tokens,
+        "ms": millis,
+        "phase": "warmup" if int(state.phase) == WARMUP else "merging",
+        "wrist": "merge" if int(state.aux_mode) == AUX_MERGE else "full",
+        "restore": restores > counts_before[0],
+        "reinit": reinits > counts_before[1],
+        "protected": int(state.protected.sum()),
+        "carrying": bool(frame.carrying),
+    }
+
+
+def _summary(args, cfg, records, state, compile_s) -> dict:
+    """What ``summary.json`` holds (its ``files`` added later): tokens, ρ (also past warmup),
+    compressor time, compile time and the state's counters."""
+    import jax
+
+    total = cfg.num_tokens
     counts = np.array([r["tokens"] for r in records])
+    millis = [r["ms"] for r in records]
     steady = counts[cfg.warmup_frames :] if len(counts) > cfg.warmup_frames else counts
-    summary = {
+    return {
         "mode": "synthetic",
         "device": jax.devices()[0].device_kind,
         "backend": jax.default_backend(),
@@ -131,32 +137,16 @@ def run_synthetic(args: argparse.Namespace) -> dict:
         "nonfinite_tokens": int(state.nonfinite_count),
         "tokens_per_step": counts.tolist(),
     }
-    print(
-        format_table(
-            [
-                {
-                    "tokens": f"{summary['tokens_mean']:.1f}",
-                    "rho": f"{summary['retention_rho']:.3f}",
-                    "rho_w": f"{summary['retention_rho_after_warmup']:.3f}",
-                    "ms": f"{summary['compressor_ms_median']:.2f}",
-                    "compile": f"{compile_s:.1f}",
-                    "restores": summary["restores"],
-                    "reinits": summary["reinits"],
-                }
-            ],
-            [
-                ("tokens", "mean tokens"),
-                ("rho", "rho"),
-                ("rho_w", "rho after warmup"),
-                ("ms", "compressor ms/step (median)"),
-                ("compile", "compile s"),
-                ("restores", "restores"),
-                ("reinits", "re-inits"),
-            ],
-        )
-    )
 
-    os.makedirs(args.out, exist_ok=True)
+
+def _save_figures(args, cfg, scene, records) -> dict:
+    """Writes the token map of the last step, tokens over time (restores and re-initializations
+    marked) and, unless ``--no-video``, the animated token map; returns ``{kind: path}``."""
+    from depthcache_jax import viz
+    from depthcache_jax.synthetic import synthetic_images
+
+    total = cfg.num_tokens
+    counts = np.array([r["tokens"] for r in records])
     events = {
         "restore": [r["step"] for r in records if r["restore"]],
         "re-init": [r["step"] for r in records if r["reinit"]],
@@ -177,7 +167,7 @@ def run_synthetic(args: argparse.Namespace) -> dict:
             events=events,
         ),
     }
-    if keep_for_video:
+    if not args.no_video:
         paths["video"] = viz.save_token_map_animation(
             os.path.join(args.out, "token_map.gif"),
             cfg,
@@ -186,8 +176,4 @@ def run_synthetic(args: argparse.Namespace) -> dict:
             [r["_state"] for r in records],
             titles=[f"step {r['step']}: {r['tokens']}/{total} tokens" for r in records],
         )
-    summary["files"] = paths
-    with open(os.path.join(args.out, "summary.json"), "w") as handle:
-        json.dump(summary, handle, indent=2)
-    print("wrote " + ", ".join(paths.values()) + f", {os.path.join(args.out, 'summary.json')}")
-    return summary
+    return paths
