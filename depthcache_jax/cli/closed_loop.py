@@ -1,78 +1,139 @@
 """The default mode: each compressor through the bucketed deployment loop (`depthcache_jax.deploy`)
-with the policy of `depthcache_jax.cli.policy` (`run_closed_loop`)."""
+with the policy of `depthcache_jax.cli.policy` (`run_closed_loop`).
+
+The run in its steps: `_run_all` runs `_run_one` per compressor (a failure is kept, the others
+still run); `_run_one` is `_configured_compressor`, `_deploy` and `_compressor_summary`;
+`_save_figures` draws the plot and the token map of `pick_token_map_call`;
+`depthcache_jax.cli.report` prints the table and writes ``summary.json``.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
+from depthcache_jax.cli import report
 from depthcache_jax.cli.args import parse_latency
 from depthcache_jax.cli.policy import resolve_loop
-from depthcache_jax.cli.report import format_table
 from depthcache_jax.overrides import parse_overrides
 
 
-def fit_compressor(compressor, model, overrides: dict):
-    """``(compressor fitted to the model, note or None)``: the compressor's defaults made to fit
-    ``model``. FastV's default layer K = 2 does not exist in the 2-layer tiny model, so K is
-    clipped to ``depth − 1`` (unless ``--set prune_layer=...`` asked for a layer) and the note says
-    so."""
-    from depthcache_jax import compressors
-    from depthcache_jax.compressors.fastv import fit_prune_layer
+def run_closed_loop(args: argparse.Namespace) -> dict:
+    """The closed loop per compressor through the deployment loop; table, figures, summary.
 
-    if compressor.kind != compressors.MODEL or "prune_layer" in overrides:
-        return compressor, None
-    config, note = fit_prune_layer(compressor.config, model.depth)
-    if note is None:
-        return compressor, None
-    return compressor.replace(prune_layer=config.prune_layer), f"{compressor.name}: {note}"
+    A compressor that fails is reported in the table (and ``summary.json``, under ``failed``) with
+    its error; the others still run and every file is still written.
+    """
+    import jax
+
+    from depthcache_jax import rollout
+
+    model, params, note, names, base = resolve_loop(args)
+    _print_setup(args, model, note, base)
+    wait = parse_latency(args.latency)
+    if wait is not None:
+        _print_latency(args, wait, base)
+    text = rollout.instruction_tokens(base)
+    overrides = parse_overrides(args.set)
+    if overrides:
+        print(f"compressor overrides: {overrides}")
+    runs = _run_all(names, args, model, params, text, base, overrides)
+    report.print_loop_table(runs.rows, wait, perturb=bool(base.task.perturb))
+    report.print_loop_notes(runs.results, runs.failed, base.num_tokens, note)
+    os.makedirs(args.out, exist_ok=True)
+    paths, token_map_call = _save_figures(args, runs.counts, base.num_tokens, runs.video)
+    summary = {
+        "mode": "closed_loop",
+        "task": args.task,
+        "policy": model.name,
+        "weights": note,
+        "device": jax.devices()[0].device_kind,
+        "backend": jax.default_backend(),
+        "num_tokens_total": base.num_tokens,
+        "execute": args.execute,
+        "latency": "off" if wait is None else wait,
+        "latency_mode": "off" if wait is None else args.latency_mode,
+        "seed": args.seed,
+        "compressor_overrides": overrides,
+        "compressors": runs.results,
+        "failed": runs.failed,
+        "token_map_call": token_map_call,
+        "files": paths,
+    }
+    report.write_summary(args.out, summary)
+    return summary
 
 
-def _seconds(value) -> str:
-    """``"1.25"`` or ``"-"`` for a missing (None / NaN) number of seconds."""
-    return "-" if value is None or not np.isfinite(value) else f"{float(value):.2f}"
+def _print_setup(args, model, note, base) -> None:
+    """The run's first lines: task, policy and its layout, episodes, device; whose weights."""
+    import jax
+
+    total = base.num_tokens
+    print(
+        f"Closed loop: task {args.task!r} ({base.task.instruction!r}), policy {model.name} "
+        f"({len(model.cameras)} cameras x {total // len(model.cameras)} tokens, width "
+        f"{model.width}), {args.episodes} episode(s) of <= {base.calls_per_episode} calls x "
+        f"{args.execute} actions per compressor, device {jax.devices()[0].device_kind}"
+    )
+    print(f"policy: {note}")
 
 
-def _primary_tokens(cfg, reduced) -> int:
-    """Valid tokens of the compressor's primary (first) view in one `Reduced`."""
-    count = cfg.compressor.views[0].num_patches
-    return int(np.asarray(reduced.mask)[:count].sum())
+def _print_latency(args, wait, base) -> None:
+    """What ``--latency`` / ``--latency-mode`` make the world do while the model thinks."""
+    what = "each call's measured policy time" if wait == "measured" else f"{wait:g} ms a call"
+    print(
+        f"latency: the world keeps going for {what} ({args.latency_mode}: the robot "
+        + ("holds still" if args.latency_mode == "sync" else "executes the previous chunk")
+        + f" meanwhile), at {1e3 * base.task.control_dt:g} ms a control step"
+    )
 
 
-def pick_token_map_call(cfg, frames: Sequence[dict]) -> tuple[int, bool]:
-    """``(index, merged)``: the call drawn in ``token_map.png``. The middle one of the calls whose
-    primary view is merged (fewer tokens than patches), so the map shows merged groups; with no
-    such call (``merged = False``), the middle one past warmup, so the depth regions and protected
-    patches still show, else the middle call."""
-    full = cfg.compressor.views[0].num_patches
-    merged = [i for i, f in enumerate(frames) if _primary_tokens(cfg, f["reduced"]) < full]
-    if merged:
-        return merged[len(merged) // 2], True
-    phase = lambda f: int(np.asarray(getattr(f.get("compressor_state"), "phase", 0)))
-    past_warmup = [i for i, f in enumerate(frames) if phase(f) != 0]
-    candidates = past_warmup or list(range(len(frames)))
-    return candidates[len(candidates) // 2], False
+class _Runs(NamedTuple):
+    """Every compressor's run, in the order of ``--compressors``."""
+
+    results: dict  # name -> its summary (the ones that ran)
+    rows: list  # the table's rows, a failed compressor's included
+    counts: dict  # name -> image tokens per call
+    failed: dict  # name -> "ErrorType: message"
+    video: tuple | None  # (name, LoopConfig, frames) of the first compressor that captured some
+
+
+def _run_all(names, args, model, params, text, base, overrides) -> _Runs:
+    """`_run_one` per compressor; one that raises is printed (with its traceback, on stderr),
+    kept in ``failed`` and tabled as FAILED, and the next one runs."""
+    import traceback
+
+    results, rows, counts_by_name, failed = {}, [], {}, {}
+    video = None
+    for name in names:
+        try:
+            summary, counts, captured = _run_one(
+                name, args, model, params, text, base, overrides, video is None
+            )
+        except Exception as error:  # one compressor's failure must not lose the others' results
+            failed[name] = f"{type(error).__name__}: {error}"
+            print(f"{name} FAILED: {failed[name]}", file=sys.stderr)
+            traceback.print_exc(file=sys.stderr)
+            rows.append(report.failed_row(name))
+            continue
+        video = video or captured
+        counts_by_name[name] = counts
+        results[name] = summary
+        rows.append(report.loop_row(name, summary))
+    return _Runs(results, rows, counts_by_name, failed, video)
 
 
 def _run_one(name, args, model, params, text, base, overrides, capture_video):
     """One compressor through the deployment loop: ``(summary, counts, video frames or None)``."""
-    import jax
-    from tqdm.auto import tqdm
+    from depthcache_jax import compressors, rollout
 
-    from depthcache_jax import compressors, deploy, latency, rollout
-
-    compressor = compressors.get(name)
-    fields = {f.name for f in dataclasses.fields(compressor.config)}
-    applied = {k: v for k, v in overrides.items() if k in fields}
-    compressor, note = fit_compressor(compressor.replace(**applied), model, applied)
-    if note:
-        print(note)
+    compressor, note = _configured_compressor(name, model, overrides)
     wait = parse_latency(getattr(args, "latency", "off"))
     cfg = rollout.make_loop_config(
         base.task,
@@ -82,8 +143,43 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
         num_calls=base.calls_per_episode,
         latency_mode="off" if wait is None else args.latency_mode,
     )
-    frames = []
     capture = capture_video and cfg.compressor.kind != compressors.MODEL and name != "identity"
+    records, stats, frames = _deploy(name, args, cfg, params, text, wait, capture)
+    summary = _compressor_summary(name, records, stats, cfg, base, wait, note)
+    return (
+        summary,
+        summary["tokens_per_call"],
+        ((name, cfg, frames) if capture and frames else None),
+    )
+
+
+def _configured_compressor(name, model, overrides):
+    """``(compressor, note or None)``: the registry's ``name`` with the ``--set`` overrides that
+    are fields of its config, fitted to the model (`fit_compressor`; its note is printed)."""
+    from depthcache_jax import compressors
+
+    compressor = compressors.get(name)
+    fields = {f.name for f in dataclasses.fields(compressor.config)}
+    applied = {k: v for k, v in overrides.items() if k in fields}
+    compressor, note = fit_compressor(compressor.replace(**applied), model, applied)
+    if note:
+        print(note)
+    return compressor, note
+
+
+def _deploy(name, args, cfg, params, text, wait, capture):
+    """``args.episodes`` episodes of ``cfg`` through `deploy.run_deployment`, with a progress bar.
+
+    Returns:
+      ``(records, stats, frames)``: ``frames`` holds each call of episode 0 (its extras and token
+      count) when ``capture``, else it is empty.
+    """
+    import jax
+    from tqdm.auto import tqdm
+
+    from depthcache_jax import deploy, latency
+
+    frames = []
     calls = args.episodes * cfg.calls_per_episode
     bar = tqdm(total=calls, desc=name, disable=args.no_progress, file=sys.stderr)
 
@@ -107,6 +203,12 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
         )
     finally:
         bar.close()
+    return records, stats, frames
+
+
+def _compressor_summary(name, records, stats, cfg, base, wait, note) -> dict:
+    """One compressor's entry of ``summary.json``: the deployment's timings and compiles
+    (``stats.summary()``), simulated time (`_sim_summary`), success and tokens per call."""
     summary = stats.summary()
     summary["sim"] = _sim_summary(records, cfg, wait)
     success = [bool(r.success) for r in records if bool(r.done)]
@@ -122,7 +224,7 @@ def _run_one(name, args, model, params, text, base, overrides, capture_video):
     )
     if note:
         summary["note"] = note
-    return summary, counts, ((name, cfg, frames) if capture and frames else None)
+    return summary
 
 
 def _sim_summary(records, cfg, wait) -> dict:
@@ -151,126 +253,52 @@ def _sim_summary(records, cfg, wait) -> dict:
     }
 
 
-def run_closed_loop(args: argparse.Namespace) -> dict:
-    """The closed loop per compressor through the deployment loop; table, figures, summary.
+def fit_compressor(compressor, model, overrides: dict):
+    """``(compressor fitted to the model, note or None)``: the compressor's defaults made to fit
+    ``model``. FastV's default layer K = 2 does not exist in the 2-layer tiny model, so K is
+    clipped to ``depth − 1`` (unless ``--set prune_layer=...`` asked for a layer) and the note says
+    so."""
+    from depthcache_jax import compressors
+    from depthcache_jax.compressors.fastv import fit_prune_layer
 
-    A compressor that fails is reported in the table (and ``summary.json``, under ``failed``) with
-    its error; the others still run and every file is still written.
+    if compressor.kind != compressors.MODEL or "prune_layer" in overrides:
+        return compressor, None
+    config, note = fit_prune_layer(compressor.config, model.depth)
+    if note is None:
+        return compressor, None
+    return compressor.replace(prune_layer=config.prune_layer), f"{compressor.name}: {note}"
+
+
+def _primary_tokens(cfg, reduced) -> int:
+    """Valid tokens of the compressor's primary (first) view in one `Reduced`."""
+    count = cfg.compressor.views[0].num_patches
+    return int(np.asarray(reduced.mask)[:count].sum())
+
+
+def pick_token_map_call(cfg, frames: Sequence[dict]) -> tuple[int, bool]:
+    """``(index, merged)``: the call drawn in ``token_map.png``. The middle one of the calls whose
+    primary view is merged (fewer tokens than patches), so the map shows merged groups; with no
+    such call (``merged = False``), the middle one past warmup, so the depth regions and protected
+    patches still show, else the middle call."""
+    full = cfg.compressor.views[0].num_patches
+    merged = [i for i, f in enumerate(frames) if _primary_tokens(cfg, f["reduced"]) < full]
+    if merged:
+        return merged[len(merged) // 2], True
+    phase = lambda f: int(np.asarray(getattr(f.get("compressor_state"), "phase", 0)))
+    past_warmup = [i for i, f in enumerate(frames) if phase(f) != 0]
+    candidates = past_warmup or list(range(len(frames)))
+    return candidates[len(candidates) // 2], False
+
+
+def _save_figures(args, counts_by_name, total, video):
+    """Writes tokens over time of every compressor and, for the captured one, `_save_token_map`'s
+    figures.
+
+    Returns:
+      ``({kind: path}, the call drawn in token_map.png or None)``.
     """
-    import traceback
+    from depthcache_jax import viz
 
-    import jax
-
-    from depthcache_jax import rollout, viz
-
-    model, params, note, names, base = resolve_loop(args)
-    total = base.num_tokens
-    print(
-        f"Closed loop: task {args.task!r} ({base.task.instruction!r}), policy {model.name} "
-        f"({len(model.cameras)} cameras x {total // len(model.cameras)} tokens, width "
-        f"{model.width}), {args.episodes} episode(s) of <= {base.calls_per_episode} calls x "
-        f"{args.execute} actions per compressor, device {jax.devices()[0].device_kind}"
-    )
-    print(f"policy: {note}")
-    wait = parse_latency(args.latency)
-    if wait is not None:
-        what = "each call's measured policy time" if wait == "measured" else f"{wait:g} ms a call"
-        print(
-            f"latency: the world keeps going for {what} ({args.latency_mode}: the robot "
-            + ("holds still" if args.latency_mode == "sync" else "executes the previous chunk")
-            + f" meanwhile), at {1e3 * base.task.control_dt:g} ms a control step"
-        )
-    text = rollout.instruction_tokens(base)
-    overrides = parse_overrides(args.set)
-    if overrides:
-        print(f"compressor overrides: {overrides}")
-    results, rows, counts_by_name, failed = {}, [], {}, {}
-    video = None
-    for name in names:
-        try:
-            summary, counts, captured = _run_one(
-                name, args, model, params, text, base, overrides, video is None
-            )
-        except Exception as error:  # one compressor's failure must not lose the others' results
-            failed[name] = f"{type(error).__name__}: {error}"
-            print(f"{name} FAILED: {failed[name]}", file=sys.stderr)
-            traceback.print_exc(file=sys.stderr)
-            rows.append({"name": name, "tokens": "FAILED", "rho": "-", "success": "-"})
-            continue
-        video = video or captured
-        counts_by_name[name] = counts
-        results[name] = summary
-        rows.append(
-            {
-                "name": name,
-                "tokens": f"{summary['tokens_model_mean']:.1f}",
-                "rho": f"{summary['retention_rho']:.3f}",
-                "call": f"{summary['call_ms_median']:.1f}",
-                "model": f"{summary['model_ms_median']:.1f}",
-                "compress": f"{summary['compress_ms_median']:.2f}",
-                "read": f"{summary['read_count_ms_median']:.3f}",
-                "success": f"{summary['successes']}/{summary['episodes']}",
-                "buckets": ",".join(map(str, summary["buckets_used"])),
-                "compiles": summary["model_compiles"],
-                "xla": f"{summary['backend_compiles']} ({summary['compile_s']:.0f} s)",
-                "waste": f"{summary['padding_waste']:.3f}",
-                "nonfinite": summary["nonfinite_tokens"],
-                "wait": f"{summary['sim']['wait_steps_mean']:.1f}",
-                "calls": f"{summary['sim']['calls_per_episode'] or float('nan'):.1f}",
-                "episode_s": _seconds(np.mean(summary["sim"]["episode_s"] or [np.nan])),
-                "recovery": _seconds(summary["sim"]["recovery_s_median"]),
-            }
-        )
-    latency_columns = []
-    if wait is not None:
-        latency_columns = [("wait", "wait steps/call"), ("calls", "calls/episode")]
-        latency_columns += [("episode_s", "sim s/episode")]
-        latency_columns += [("recovery", "recovery s")] if base.task.perturb else []
-    print(
-        format_table(
-            rows,
-            [
-                ("name", "compressor"),
-                ("tokens", "tokens/call"),
-                ("rho", "rho"),
-                ("call", "ms/call"),
-                ("model", "model ms"),
-                ("compress", "compressor ms"),
-                ("read", "count read ms"),
-                ("success", "success"),
-                ("buckets", "buckets"),
-                ("compiles", "model compiles"),
-                ("xla", "XLA compiles"),
-                ("waste", "padding waste"),
-                ("nonfinite", "non-finite tokens"),
-                *latency_columns,
-            ],
-        )
-    )
-    print(
-        "ms are medians over calls after the first (render + encode + compressor + model + "
-        "physics); 'model ms' = compact + sample_actions on the chosen bucket; 'model compiles' "
-        "= one per bucket; 'XLA compiles' counts every backend compile of the run (pieces shared "
-        "with an earlier compressor are not compiled again); 'non-finite tokens' = image tokens "
-        "with a NaN or inf the compressor replaced and kept out of merging."
-    )
-    for name, message in failed.items():
-        print(f"FAILED {name}: {message}")
-    if "identity" in results:
-        reference = results["identity"]["model_ms_median"]
-        for name, summary in results.items():
-            if name == "identity":
-                continue
-            ratio = reference / summary["model_ms_median"]
-            same = summary["buckets_used"] == [total]
-            print(
-                f"model time identity / {name}: {ratio:.2f}x"
-                + (" (same full-length bucket every call: the difference is noise)" if same else "")
-            )
-    if note.startswith("RANDOM"):
-        print("NOTE: " + note)
-
-    os.makedirs(args.out, exist_ok=True)
     paths = {
         "tokens_over_time": viz.save_tokens_over_time(
             os.path.join(args.out, "tokens_over_time.png"),
@@ -280,55 +308,40 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
             xlabel="model call",
         )
     }
-    token_map_call = None
-    if video is not None:
-        name, cfg, frames = video
-        views = cfg.compressor.config
-        state_of = lambda f: (
-            f["compressor_state"] if hasattr(f["compressor_state"], "region") else None
-        )
-        token_map_call, merged = pick_token_map_call(cfg, frames)
-        shown = frames[token_map_call]
-        primary = cfg.compressor.views[0]
-        paths["token_map"] = viz.save_token_map(
-            os.path.join(args.out, "token_map.png"),
+    if video is None:
+        return paths, None
+    drawn, token_map_call = _save_token_map(args, video, total)
+    return paths | drawn, token_map_call
+
+
+def _save_token_map(args, video, total):
+    """The token map of one call of the captured episode (`pick_token_map_call`) and, unless
+    ``--no-video``, the episode as an animated token map: ``({kind: path}, that call)``."""
+    from depthcache_jax import viz
+
+    paths = {}
+    name, cfg, frames = video
+    views = cfg.compressor.config
+    state_of = lambda f: f["compressor_state"] if hasattr(f["compressor_state"], "region") else None
+    token_map_call, merged = pick_token_map_call(cfg, frames)
+    shown = frames[token_map_call]
+    primary = cfg.compressor.views[0]
+    paths["token_map"] = viz.save_token_map(
+        os.path.join(args.out, "token_map.png"),
+        views,
+        shown["rgb"],
+        shown["reduced"],
+        state_of(shown),
+        title=f"{name}, episode 0, call {token_map_call}: {shown['tokens']}/{total} tokens"
+        + ("" if merged else f" ({primary.name} never merged in this episode)"),
+    )
+    if not args.no_video:
+        paths["video"] = viz.save_token_map_animation(
+            os.path.join(args.out, "episode.gif"),
             views,
-            shown["rgb"],
-            shown["reduced"],
-            state_of(shown),
-            title=f"{name}, episode 0, call {token_map_call}: {shown['tokens']}/{total} tokens"
-            + ("" if merged else f" ({primary.name} never merged in this episode)"),
+            [f["rgb"] for f in frames],
+            [f["reduced"] for f in frames],
+            [state_of(f) for f in frames],
+            titles=[f"{name} call {i}: {f['tokens']}/{total} tokens" for i, f in enumerate(frames)],
         )
-        if not args.no_video:
-            paths["video"] = viz.save_token_map_animation(
-                os.path.join(args.out, "episode.gif"),
-                views,
-                [f["rgb"] for f in frames],
-                [f["reduced"] for f in frames],
-                [state_of(f) for f in frames],
-                titles=[
-                    f"{name} call {i}: {f['tokens']}/{total} tokens" for i, f in enumerate(frames)
-                ],
-            )
-    summary = {
-        "mode": "closed_loop",
-        "task": args.task,
-        "policy": model.name,
-        "weights": note,
-        "device": jax.devices()[0].device_kind,
-        "backend": jax.default_backend(),
-        "num_tokens_total": total,
-        "execute": args.execute,
-        "latency": "off" if wait is None else wait,
-        "latency_mode": "off" if wait is None else args.latency_mode,
-        "seed": args.seed,
-        "compressor_overrides": overrides,
-        "compressors": results,
-        "failed": failed,
-        "token_map_call": token_map_call,
-        "files": paths,
-    }
-    with open(os.path.join(args.out, "summary.json"), "w") as handle:
-        json.dump(summary, handle, indent=2)
-    print("wrote " + ", ".join(paths.values()) + f", {os.path.join(args.out, 'summary.json')}")
-    return summary
+    return paths, token_map_call

@@ -7,6 +7,8 @@ import json
 import os
 from collections.abc import Sequence
 
+import numpy as np
+
 #: The per-step table of ``--synthetic``: ``(record key, header)``.
 SYNTHETIC_STEP_COLUMNS = [
     ("step", "step"),
@@ -89,3 +91,93 @@ def print_synthetic_summary(summary: dict) -> None:
         "reinits": summary["reinits"],
     }
     print(format_table([row], SYNTHETIC_SUMMARY_COLUMNS))
+
+
+#: The closed loop's table, one row per compressor (`loop_row`); with ``--latency``,
+#: `print_loop_table` adds the simulated-time columns.
+LOOP_COLUMNS = [
+    ("name", "compressor"),
+    ("tokens", "tokens/call"),
+    ("rho", "rho"),
+    ("call", "ms/call"),
+    ("model", "model ms"),
+    ("compress", "compressor ms"),
+    ("read", "count read ms"),
+    ("success", "success"),
+    ("buckets", "buckets"),
+    ("compiles", "model compiles"),
+    ("xla", "XLA compiles"),
+    ("waste", "padding waste"),
+    ("nonfinite", "non-finite tokens"),
+]
+
+
+def _seconds(value) -> str:
+    """``"1.25"`` or ``"-"`` for a missing (None / NaN) number of seconds."""
+    return "-" if value is None or not np.isfinite(value) else f"{float(value):.2f}"
+
+
+def loop_row(name: str, summary: dict) -> dict:
+    """One compressor's row of the closed loop's table, from its entry of ``summary.json``."""
+    return {
+        "name": name,
+        "tokens": f"{summary['tokens_model_mean']:.1f}",
+        "rho": f"{summary['retention_rho']:.3f}",
+        "call": f"{summary['call_ms_median']:.1f}",
+        "model": f"{summary['model_ms_median']:.1f}",
+        "compress": f"{summary['compress_ms_median']:.2f}",
+        "read": f"{summary['read_count_ms_median']:.3f}",
+        "success": f"{summary['successes']}/{summary['episodes']}",
+        "buckets": ",".join(map(str, summary["buckets_used"])),
+        "compiles": summary["model_compiles"],
+        "xla": f"{summary['backend_compiles']} ({summary['compile_s']:.0f} s)",
+        "waste": f"{summary['padding_waste']:.3f}",
+        "nonfinite": summary["nonfinite_tokens"],
+        "wait": f"{summary['sim']['wait_steps_mean']:.1f}",
+        "calls": f"{summary['sim']['calls_per_episode'] or float('nan'):.1f}",
+        "episode_s": _seconds(np.mean(summary["sim"]["episode_s"] or [np.nan])),
+        "recovery": _seconds(summary["sim"]["recovery_s_median"]),
+    }
+
+
+def failed_row(name: str) -> dict:
+    """The row of a compressor that failed (its error is printed under the table)."""
+    return {"name": name, "tokens": "FAILED", "rho": "-", "success": "-"}
+
+
+def print_loop_table(rows: Sequence[dict], wait, perturb: bool) -> None:
+    """The closed loop's table; with a latency (``wait`` not None) also wait steps, calls and
+    simulated seconds per episode, and on a perturbed task the recovery time."""
+    latency_columns = []
+    if wait is not None:
+        latency_columns = [("wait", "wait steps/call"), ("calls", "calls/episode")]
+        latency_columns += [("episode_s", "sim s/episode")]
+        latency_columns += [("recovery", "recovery s")] if perturb else []
+    print(format_table(rows, [*LOOP_COLUMNS, *latency_columns]))
+
+
+def print_loop_notes(results: dict, failed: dict, total: int, note: str) -> None:
+    """Under the table: what the columns measure, each failure, the identity / compressor model
+    time ratios and, for random weights, that success means nothing."""
+    print(
+        "ms are medians over calls after the first (render + encode + compressor + model + "
+        "physics); 'model ms' = compact + sample_actions on the chosen bucket; 'model compiles' "
+        "= one per bucket; 'XLA compiles' counts every backend compile of the run (pieces shared "
+        "with an earlier compressor are not compiled again); 'non-finite tokens' = image tokens "
+        "with a NaN or inf the compressor replaced and kept out of merging."
+    )
+    for name, message in failed.items():
+        print(f"FAILED {name}: {message}")
+    if "identity" in results:
+        reference = results["identity"]["model_ms_median"]
+        for name, summary in results.items():
+            if name == "identity":
+                continue
+            ratio = reference / summary["model_ms_median"]
+            same = summary["buckets_used"] == [total]
+            print(
+                f"model time identity / {name}: {ratio:.2f}x"
+                + (" (same full-length bucket every call: the difference is noise)" if same else "")
+            )
+    if note.startswith("RANDOM"):
+        print("NOTE: " + note)
