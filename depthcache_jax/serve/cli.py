@@ -18,15 +18,23 @@ from collections.abc import Sequence
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The flags of ``depthcache-jax serve``."""
-    from depthcache_jax.serve import specs
-
+    """The flags of ``depthcache-jax serve``: what is served, where, and how much at once."""
     parser = argparse.ArgumentParser(
         prog="depthcache-jax serve",
         description="Serve an openpi pi0.5 checkpoint with a token compressor (default DepthCache) "
         "to openpi clients (openpi-client's WebsocketClientPolicy), over openpi's websocket "
         "protocol.",
     )
+    _add_policy_flags(parser)
+    _add_server_flags(parser)
+    _add_capacity_flags(parser)
+    return parser
+
+
+def _add_policy_flags(parser: argparse.ArgumentParser) -> None:
+    """What is served: config, checkpoint, norm stats, tokenizer, compressor and its overrides."""
+    from depthcache_jax.serve import specs
+
     parser.add_argument(
         "--config",
         default="pi05_libero",
@@ -58,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FIELD=VALUE",
         help="override a compressor config field (Python literal), e.g. --set warmup_frames=3",
     )
+
+
+def _add_server_flags(parser: argparse.ArgumentParser) -> None:
+    """Where and how it serves: address, key, default prompt, seed and what compiles first."""
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
     parser.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 = any)")
     parser.add_argument(
@@ -71,6 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("all", "first", "none"),
         help="compile before serving: every bucket (default), the first call only, or nothing",
     )
+
+
+def _add_capacity_flags(parser: argparse.ArgumentParser) -> None:
+    """How much at once: devices, batch, message size, connections and token buckets."""
     parser.add_argument(
         "--devices",
         type=int,
@@ -103,7 +119,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="comma-separated image-token capacities (default: 1/2, 5/8, 3/4, 7/8 and all of N)",
     )
-    return parser
 
 
 def use_shipped(args, model_name: str) -> None:
@@ -126,10 +141,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (serves until interrupted)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    from depthcache_jax.serve.policy import summary_line
+
+    policy = _load_policy(args)
+    print(f"policy: {summary_line(policy)}", flush=True)
+    if args.checkpoint is None:
+        print("WARNING: no --checkpoint: serving RANDOM WEIGHTS", flush=True)
+    warm = policy.warmup(args.warmup)
+    print(f"warmup ({args.warmup}): {warm['seconds']:.1f} s, buckets {warm['buckets']}", flush=True)
+    server = _make_server(args, policy)
+    server.start()
+    print(f"serving on ws://{args.host}:{server.port}", flush=True)
+    try:
+        server.join()
+    except KeyboardInterrupt:
+        server.stop()
+    return 0
+
+
+def _load_policy(args):
+    """The `ServedPolicy` the flags ask for (the shipped checkpoint without ``--checkpoint``).
+
+    Raises:
+      SystemExit: an unknown compressor, bad ``--buckets``, or a checkpoint that does not load.
+    """
     from depthcache_jax import compressors
     from depthcache_jax.overrides import parse_overrides
-    from depthcache_jax.serve import PolicyServer, ServedPolicy, get_spec
-    from depthcache_jax.serve.policy import summary_line
+    from depthcache_jax.serve import ServedPolicy, get_spec
 
     if args.compressor not in compressors.names():
         raise SystemExit(f"--compressor: unknown {args.compressor!r}; known {compressors.names()}")
@@ -158,11 +196,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except (FileNotFoundError, ValueError, TypeError, KeyError) as error:
         raise SystemExit(f"depthcache-jax serve: {error}") from error
-    print(f"policy: {summary_line(policy)}", flush=True)
-    if args.checkpoint is None:
-        print("WARNING: no --checkpoint: serving RANDOM WEIGHTS", flush=True)
-    warm = policy.warmup(args.warmup)
-    print(f"warmup ({args.warmup}): {warm['seconds']:.1f} s, buckets {warm['buckets']}", flush=True)
+    return policy
+
+
+def _make_server(args, policy):
+    """The `PolicyServer` of ``policy`` at ``--host``/``--port`` with the flags' limits (printed).
+
+    Raises:
+      SystemExit: a limit the server refuses.
+    """
+    from depthcache_jax.serve import PolicyServer
+
     max_bytes = None if args.max_message_mb is None else int(args.max_message_mb * 2**20)
     try:
         server = PolicyServer(
@@ -180,13 +224,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{server.max_connections} robots at once",
         flush=True,
     )
-    server.start()
-    print(f"serving on ws://{args.host}:{server.port}", flush=True)
-    try:
-        server.join()
-    except KeyboardInterrupt:
-        server.stop()
-    return 0
+    return server
 
 
 if __name__ == "__main__":
