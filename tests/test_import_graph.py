@@ -69,6 +69,17 @@ MODEL_LAYERS: list[tuple[tuple[str, ...], ...]] = [
     (("models.__init__",),),
 ]
 
+#: Inside `cli` (the main job): the flags and the report at the bottom, what the closed loop runs
+#: (`cli.policy`, which ``experiments/`` also read) above them, the two runs side by side, and the
+#: package's `main` on top.
+CLI_LAYERS: list[tuple[tuple[str, ...], ...]] = [
+    (("cli.args",), ("cli.report",)),
+    (("cli.policy",),),
+    (("cli.synthetic",), ("cli.closed_loop",)),
+    (("cli.__init__",),),
+    (("cli.__main__",),),
+]
+
 
 def module_names(package: pathlib.Path = PACKAGE) -> dict[str, pathlib.Path]:
     """Dotted name relative to the package (``"models.fast"``; ``"__init__"`` for the root,
@@ -246,9 +257,11 @@ def test_every_module_has_a_layer():
     assert [name for name in sorted(graph) if placement(PACKAGE_LAYERS, name) is None] == []
     models = [name for name in sorted(graph) if name.startswith("models.")]
     assert [name for name in models if placement(MODEL_LAYERS, name) is None] == []
+    cli = [name for name in sorted(graph) if name.startswith("cli.")]
+    assert [name for name in cli if placement(CLI_LAYERS, name) is None] == []
 
 
-@pytest.mark.parametrize("layers", ["PACKAGE_LAYERS", "MODEL_LAYERS"])
+@pytest.mark.parametrize("layers", ["PACKAGE_LAYERS", "MODEL_LAYERS", "CLI_LAYERS"])
 def test_no_upward_import(layers):
     found = upward_imports(build_graph(), globals()[layers])
     assert not found, f"imports against {layers}:\n" + "\n".join(found)

@@ -20,6 +20,11 @@ compressor ms/step, phase, wrist mode, restores, re-initializations), a summary,
 ``--out`` (default ``out/``) the token map (PNG), tokens over time (PNG), an animated GIF of the
 token map and ``summary.json``.
 
+The package, bottom up: `cli.args` (the flags: `build_parser`, `parse_latency`) and `cli.report`
+(the tables and ``summary.json``); `cli.policy` (the policy's weights and `resolve_loop`, which
+``experiments/`` share); the two runs, `cli.closed_loop` (`run_closed_loop`) and `cli.synthetic`
+(`run_synthetic`); and `main` here, which picks one.
+
 Example:
   python -m depthcache_jax                                   # closed loop, 2 episodes each
   python -m depthcache_jax --episodes 1 --compressors depthcache,tome_uniform
