@@ -65,6 +65,18 @@ def compact(
     return tokens, out_mask, positions
 
 
+def compact_sizes(reduced: Reduced, capacity: int) -> Int[Array, " C"]:
+    """``[C]`` the sizes (patches represented) of `compact`'s ``capacity`` slots, in its order.
+
+    A valid token's size goes to its rank among the valid tokens; padding slots get 0. On overflow
+    the tokens that `compact` folds into its last slot add their sizes to that slot, so the sizes
+    still sum to the patches represented.
+    """
+    rank = jnp.cumsum(reduced.mask.astype(jnp.int32)) - 1
+    slot = jnp.where(reduced.mask, jnp.minimum(rank, capacity - 1), capacity)
+    return jnp.zeros((capacity + 1,), jnp.int32).at[slot].add(reduced.sizes)[:capacity]
+
+
 def overflow_count(reduced: Reduced, capacity: int) -> Int[Array, ""]:
     """How many valid tokens `compact` would fold into its last slot (0 when they fit)."""
     return jnp.maximum(reduced.num_tokens - capacity, 0).astype(jnp.int32)

@@ -43,17 +43,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from depthcache_jax import compressors, latency
-from depthcache_jax.compact import compact, make_buckets, select_bucket
+from depthcache_jax.compact import make_buckets, select_bucket
 from depthcache_jax.compressors import MODEL
+from depthcache_jax.model_call import compact_call
 from depthcache_jax.rollout import (
+    SIM_ACTION_DIM,
     LoopConfig,
     LoopState,
     StepRecord,
     act,
     advance,
+    call_spec,
     execute_call,
     init_loop,
     observe_frame,
+    sampling_key,
 )
 from depthcache_jax.types import Reduced
 
@@ -73,11 +77,6 @@ def _on_duration_event(event: str, duration: float, **_) -> None:
 
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration_event)
-
-
-def sampling_key(loop: LoopState) -> jax.Array:
-    """The model call's noise key (the same rule as `rollout.loop_step`)."""
-    return jax.random.fold_in(jax.random.fold_in(loop.key, 1 << 20), loop.total_calls)
 
 
 def _canonical(cfg: LoopConfig, keep_compressor: bool = False) -> LoopConfig:
@@ -116,23 +115,17 @@ def compress(cfg: LoopConfig, compressor_state, frame):
     return cfg.compressor.step(compressor_state, frame)
 
 
-def compact_sizes(reduced: Reduced, capacity: int) -> jax.Array:
-    """``[C]`` sizes of the compacted tokens (same gather order as `compact`, when they fit)."""
-    rank = jnp.cumsum(reduced.mask.astype(jnp.int32)) - 1
-    slot = jnp.where(reduced.mask & (rank < capacity), rank, capacity)
-    return jnp.zeros((capacity + 1,), jnp.int32).at[slot].add(reduced.sizes)[:capacity]
-
-
 @functools.partial(jax.jit, static_argnums=(0, 4))
 def _act_compact(cfg: LoopConfig, params, text, reduced: Reduced, capacity: int, key):
     TRACES[f"act_compact/{capacity}"] += 1
-    tokens, mask, positions = compact(reduced, capacity)
-    sizes = compact_sizes(reduced, capacity)
-    return act(cfg, params, text, tokens, mask, positions, sizes, key)
+    actions, attention, kept, used = compact_call(
+        call_spec(cfg), params, text, reduced, capacity, key
+    )
+    return actions[:, :SIM_ACTION_DIM], attention, kept, used
 
 
 def act_compact(cfg: LoopConfig, params, text, reduced: Reduced, capacity: int, key):
-    """`compact` into ``capacity`` slots, then the model call (`rollout.act`) on them.
+    """`compact` into ``capacity`` slots, then the model call on them (`model_call.compact_call`).
 
     Returns `rollout.act`'s ``(chunk [H, 7], attention [N], kept [N], num_tokens)``.
     """

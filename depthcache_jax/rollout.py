@@ -70,6 +70,7 @@ from depthcache_jax.config import (
     check_choice,
     check_int,
 )
+from depthcache_jax.model_call import CallSpec, call_model, make_frame
 from depthcache_jax.types import Frame
 
 #: LIBERO action layout: the sim executes the first 7 dims of the model's (padded) action vector.
@@ -455,20 +456,14 @@ def observe_frame(cfg: LoopConfig, params, loop: LoopState) -> tuple[Frame, Any]
         obs.depth[index] if view.depth_shape is not None else None
         for index, view in enumerate(views)
     )
-    frame = Frame(
-        tokens=tuple(t[0].astype(jnp.float32) for t in tokens),
-        depth=depth,
-        attention=loop.attention,
-        actions=loop.chunk,
-        carrying=obs.carrying,
-    )
+    frame = make_frame(tuple(t[0] for t in tokens), depth, loop.attention, loop.chunk, obs.carrying)
     return frame, obs
 
 
-def _model_inputs(cfg: LoopConfig, tokens, mask, positions, sizes):
-    image_positions = positions[None] if cfg.positions == "patch" else None
-    image_sizes = sizes[None] if cfg.proportional_attention else None
-    return tokens[None].astype(jnp.float32), mask[None], image_positions, image_sizes
+def call_spec(cfg: LoopConfig) -> CallSpec:
+    """The loop's static model-call parts (`model_call.CallSpec`)."""
+    prune = cfg.compressor.config if cfg.compressor.kind == MODEL else None
+    return CallSpec(cfg.model, cfg.num_tokens, prune, cfg.positions, cfg.proportional_attention)
 
 
 def act(
@@ -480,34 +475,12 @@ def act(
       ``(chunk [H, 7], attention_slots [N], kept_slots [N], num_tokens)``: the first 7 action
       dims; the model's attention mapped back to the N slots by position; the slots the model kept
       (the valid ones, or FastV's survivors); the image tokens the model's later layers saw.
+      `model_call.call_model` is the call; this keeps the sim's action dims.
     """
-    text_tokens, text_mask = text
-    image_tokens, image_mask, image_positions, image_sizes = _model_inputs(
-        cfg, tokens, mask, positions, sizes
+    actions, attention, kept, used = call_model(
+        call_spec(cfg), params, text, tokens, mask, positions, sizes, key
     )
-    prune = None
-    if cfg.compressor.kind == MODEL:
-        prune = cfg.compressor.config.model_prune(tokens.shape[0])
-    out = models.sample_actions(
-        cfg.model,
-        params,
-        image_tokens,
-        image_mask,
-        image_positions,
-        text_tokens[None],
-        text_mask[None],
-        key,
-        image_sizes=image_sizes,
-        prune=prune,
-    )
-    actions, attention = out[0], out[1]
-    kept = out[2][0] & mask if prune is not None else mask
-    num = cfg.num_tokens
-    slots = jnp.where(mask, positions, num)
-    attention_slots = jnp.zeros((num + 1,), jnp.float32).at[slots].add(attention[0])[:num]
-    kept_slots = jnp.zeros((num + 1,), bool).at[jnp.where(kept, positions, num)].set(True)[:num]
-    chunk = actions[0, :, :SIM_ACTION_DIM].astype(jnp.float32)
-    return chunk, attention_slots, kept_slots, kept.sum().astype(jnp.int32)
+    return actions[:, :SIM_ACTION_DIM], attention, kept, used
 
 
 def _hold() -> jax.Array:
@@ -677,11 +650,17 @@ def advance(
     return nxt, record
 
 
+def sampling_key(loop: LoopState) -> jax.Array:
+    """The model call's noise key: ``fold_in(fold_in(loop.key, 2**20), total_calls)`` (the
+    closed loop and the deployment loop draw the same noise on the same call)."""
+    return jax.random.fold_in(jax.random.fold_in(loop.key, 1 << 20), loop.total_calls)
+
+
 def loop_step(cfg: LoopConfig, params, text, loop: LoopState) -> tuple[LoopState, StepRecord]:
     """One model call of the closed loop (the body of `rollout`'s scan)."""
     frame, obs = observe_frame(cfg, params, loop)
     reduced, compressor_state = cfg.compressor.step(loop.compressor, frame)
-    key = jax.random.fold_in(jax.random.fold_in(loop.key, 1 << 20), loop.total_calls)
+    key = sampling_key(loop)
     chunk, attention, kept, count = act(
         cfg,
         params,

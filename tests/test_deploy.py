@@ -1,6 +1,7 @@
 """The bucketed deployment loop: compacted model calls equal the masked path; no token dropped."""
 
 import functools
+import types
 
 from depthcache_jax import xla_flags  # noqa: E402
 
@@ -18,6 +19,7 @@ from depthcache_jax import (  # noqa: E402  # noqa: E402
     make_buckets,
     models,
     overflow_count,
+    rollout,
     select_bucket,
     step,
 )
@@ -142,3 +144,14 @@ def test_deployment_loop_compiles_once_per_bucket_and_reports():
         k.startswith("act_compact") and k.split("/")[1] not in map(str, summary["buckets_used"])
         for k in again.traces
     ), again.traces
+
+
+def test_the_noise_key_is_the_rollouts_formula():
+    """`deploy` and `rollout` draw call ``c``'s noise from ``fold_in(fold_in(key, 2**20), c)``."""
+    assert deploy.sampling_key is rollout.sampling_key
+    loop = types.SimpleNamespace(key=jax.random.key(11), total_calls=jax.numpy.int32(5))
+    want = jax.random.fold_in(jax.random.fold_in(jax.random.key(11), 1 << 20), 5)
+    got = deploy.sampling_key(loop)
+    np.testing.assert_array_equal(jax.random.key_data(got), jax.random.key_data(want))
+    other = deploy.sampling_key(types.SimpleNamespace(key=loop.key, total_calls=6))
+    assert not np.array_equal(jax.random.key_data(other), jax.random.key_data(want))

@@ -50,7 +50,9 @@ PACKAGE_LAYERS: list[tuple[tuple[str, ...], ...]] = [
     (("cache", "compact", "__init__", "synthetic", "viz"),),
     # the VLA and the simulator: independent of each other
     (("models",), ("sim",)),
-    (("compressors",),),
+    # the one compact → model → attention path that the loop, the deployment loop and the
+    # server share, beside the compressors (neither reads the other)
+    (("compressors",), ("model_call",)),
     (("rollout",),),
     (("deploy",), ("training",)),
     (("serve",),),

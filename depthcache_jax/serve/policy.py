@@ -51,10 +51,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from depthcache_jax import compressors, models, sharding
-from depthcache_jax.compact import compact, make_buckets, select_bucket
+from depthcache_jax.compact import make_buckets, select_bucket
 from depthcache_jax.compressors import MODEL, Compressor
 from depthcache_jax.config import DepthCacheConfig
-from depthcache_jax.deploy import compact_sizes
+from depthcache_jax.model_call import CallSpec, compact_call, make_frame
 from depthcache_jax.models.normalize import NormStats, unnormalize
 from depthcache_jax.rollout import loop_views
 from depthcache_jax.serve.observation import (
@@ -64,7 +64,7 @@ from depthcache_jax.serve.observation import (
     parse_observation,
 )
 from depthcache_jax.serve.specs import PolicySpec
-from depthcache_jax.types import Frame, Reduced
+from depthcache_jax.types import Reduced
 
 logger = logging.getLogger(__name__)
 
@@ -98,14 +98,10 @@ class Session:
 
 @dataclasses.dataclass(frozen=True)
 class _ActSpec:
-    """Static arguments of the model call (hashable)."""
+    """Static arguments of one bucket's model call (hashable)."""
 
-    model: models.ModelConfig
-    num_tokens: int
+    call: CallSpec
     capacity: int
-    prune: models.FastVPrune | None
-    positions: str
-    proportional_attention: bool
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -118,14 +114,7 @@ def _fresh(compressor: Compressor, key: jax.Array):
 
 def _compress_one(compressor: Compressor, state, tokens, depth, attention, chunk, carrying):
     """One robot's compressor step; ``tokens`` per view ``[n, D]``."""
-    frame = Frame(
-        tokens=tuple(t.astype(jnp.float32) for t in tokens),
-        depth=depth,
-        attention=attention,
-        actions=chunk,
-        carrying=carrying,
-    )
-    return compressor.step(state, frame)
+    return compressor.step(state, make_frame(tokens, depth, attention, chunk, carrying))
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -156,28 +145,13 @@ def _compress_batch(compressor: Compressor, states, tokens, depth, attentions, c
 
 
 def _act_one(spec: _ActSpec, params, reduced: Reduced, text_tokens, text_mask, seed, episode, call):
-    """One robot's model call on its compacted tokens; ``(actions, attention [N], used)``."""
-    tokens, mask, positions = compact(reduced, spec.capacity)
-    sizes = compact_sizes(reduced, spec.capacity)
+    """One robot's model call on ``reduced`` compacted into ``spec.capacity`` slots
+    (`model_call.compact_call`); ``(actions [H, A_model], attention [N], used)``. The noise key of call ``call`` of
+    episode ``episode`` is ``fold_in(fold_in(key(seed), episode), call)``."""
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), episode), call)
-    out = models.sample_actions(
-        spec.model,
-        params,
-        tokens[None].astype(jnp.float32),
-        mask[None],
-        positions[None] if spec.positions == "patch" else None,
-        text_tokens[None],
-        text_mask[None],
-        key,
-        image_sizes=sizes[None] if spec.proportional_attention else None,
-        prune=spec.prune,
-    )
-    actions, attention = out[0][0], out[1][0]
-    kept = out[2][0] & mask if spec.prune is not None else mask
-    num = spec.num_tokens
-    slots = jnp.where(mask, positions, num)
-    attention_slots = jnp.zeros((num + 1,), jnp.float32).at[slots].add(attention)[:num]
-    return actions, attention_slots, kept.sum().astype(jnp.int32)
+    text = (text_tokens, text_mask)
+    actions, attention, _, used = compact_call(spec.call, params, text, reduced, spec.capacity, key)
+    return actions, attention, used
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -235,6 +209,55 @@ def needs_depth(compressor: Compressor) -> bool:
     return isinstance(compressor.config, DepthCacheConfig)
 
 
+def _check_views(spec: PolicySpec, compressor: Compressor) -> tuple:
+    """The served cameras' views, which ``compressor`` must have been built for."""
+    views = loop_views(spec.model, spec.model.vision.image_size)
+    if tuple(compressor.views) != views:
+        raise ValueError(
+            f"compressor {compressor.name!r}: views {compressor.views} do not match the served "
+            f"layout {views}; build it with serve.make_compressor"
+        )
+    return views
+
+
+def _check_buckets(num_tokens: int, buckets: Sequence[int] | None) -> tuple[int, ...]:
+    """The model's static capacities, sorted (default `make_buckets`); the largest holds N."""
+    buckets = tuple(sorted(make_buckets(num_tokens) if buckets is None else buckets))
+    if max(buckets) < num_tokens:
+        raise ValueError(
+            f"buckets: the largest {max(buckets)} is below N={num_tokens}; valid tokens could not fit"
+        )
+    return buckets
+
+
+def _check_prune(spec: PolicySpec, compressor: Compressor, num_tokens: int) -> None:
+    """A compressor that prunes inside the model (FastV) must leave a layer after its cut."""
+    if compressor.kind != MODEL:
+        return
+    prune = compressor.model_prune(num_tokens)
+    if not 1 <= prune.layer < spec.model.depth:
+        raise ValueError(
+            f"compressor {compressor.name!r}: prunes after layer {prune.layer}, the model has "
+            f"{spec.model.depth} layers (--set prune_layer=K with 1 <= K < {spec.model.depth})"
+        )
+
+
+def _state_stats(spec: PolicySpec, norm_stats: Mapping[str, NormStats] | None):
+    """The state's norm stats (None: unnormalised), once both entries are checked."""
+    if norm_stats is None:
+        return None
+    missing = [k for k in ("state", "actions") if k not in norm_stats]
+    if missing:
+        raise ValueError(f"norm_stats: missing {missing} (openpi's norm_stats.json has both)")
+    action_dims = int(np.shape(norm_stats["actions"].q01)[-1])
+    if action_dims < spec.action_dim:
+        raise ValueError(
+            f"norm_stats['actions'] covers {action_dims} dims, config {spec.name!r} returns "
+            f"{spec.action_dim}: the last dims would come back unnormalised"
+        )
+    return norm_stats["state"]
+
+
 class ServedPolicy:
     """A policy served to openpi clients: model + compressor + norm stats + tokenizer.
 
@@ -275,14 +298,7 @@ class ServedPolicy:
         devices: int | None = None,
         max_batch: int = 1,
     ):
-        if positions not in ("patch", "cumsum"):
-            raise ValueError(f"positions: 'patch' or 'cumsum', got {positions!r}")
-        views = loop_views(spec.model, spec.model.vision.image_size)
-        if tuple(compressor.views) != views:
-            raise ValueError(
-                f"compressor {compressor.name!r}: views {compressor.views} do not match the served "
-                f"layout {views}; build it with serve.make_compressor"
-            )
+        views = _check_views(spec, compressor)
         if int(max_batch) < 1:
             raise ValueError(f"--max-batch {max_batch}: need at least 1")
         self.spec = spec
@@ -299,41 +315,21 @@ class ServedPolicy:
         self.tokenizer = tokenizer
         self.norm_stats = None if norm_stats is None else dict(norm_stats)
         self.num_tokens = sum(v.num_patches for v in views)
-        self.buckets = tuple(sorted(make_buckets(self.num_tokens) if buckets is None else buckets))
-        if max(self.buckets) < self.num_tokens:
-            raise ValueError(
-                f"buckets: the largest {max(self.buckets)} is below N={self.num_tokens}; valid "
-                "tokens could not fit"
-            )
-        if compressor.kind == MODEL:
-            prune = compressor.model_prune(self.num_tokens)
-            if not 1 <= prune.layer < spec.model.depth:
-                raise ValueError(
-                    f"compressor {compressor.name!r}: prunes after layer {prune.layer}, the model "
-                    f"has {spec.model.depth} layers (--set prune_layer=K with 1 <= K < "
-                    f"{spec.model.depth})"
-                )
+        self.buckets = _check_buckets(self.num_tokens, buckets)
+        _check_prune(spec, compressor, self.num_tokens)
+        prune = compressor.config if compressor.kind == MODEL else None
+        self.call_spec = CallSpec(
+            spec.model, self.num_tokens, prune, positions, proportional_attention
+        )
         self.seed = int(seed)
-        self.positions = positions
-        self.proportional_attention = proportional_attention
         self.source = source
         self.first_call_tokens: int | None = None
-        state_stats = None
-        if self.norm_stats is not None:
-            missing = [k for k in ("state", "actions") if k not in self.norm_stats]
-            if missing:
-                raise ValueError(
-                    f"norm_stats: missing {missing} (openpi's norm_stats.json has both)"
-                )
-            state_stats = self.norm_stats["state"]
-            action_dims = int(np.shape(self.norm_stats["actions"].q01)[-1])
-            if action_dims < spec.action_dim:
-                raise ValueError(
-                    f"norm_stats['actions'] covers {action_dims} dims, config {spec.name!r} returns "
-                    f"{spec.action_dim}: the last dims would come back unnormalised"
-                )
         self.observation_spec = ObservationSpec(
-            spec, state_stats, needs_depth(compressor), compressor.name, default_prompt
+            spec,
+            _state_stats(spec, self.norm_stats),
+            needs_depth(compressor),
+            compressor.name,
+            default_prompt,
         )
 
     # ---- construction from an openpi checkpoint directory --------------------------------------
@@ -566,56 +562,18 @@ class ServedPolicy:
         return replies
 
     def _infer_rows(self, rows: list[_Row]) -> list[tuple[int, dict]]:
+        """One batch of up to `max_batch` robots: encode, compress, the model per bucket, replies."""
         size = len(rows)
         padded = rows + [rows[0]] * (self.max_batch - size)  # rows of padding: copies of the first
-        requests = [row.request for row in padded]
-        currents = [row.current for row in padded]
-        params = self._params(currents[0])
+        params = self._params(padded[0].current)
         prepared = time.perf_counter()
-        images = {
-            camera: np.stack([r.images[camera] for r in requests]) for camera in requests[0].images
-        }
-        tokens = models.encode_images(self.spec.model, params, images)
-        tokens = jax.block_until_ready(tokens)
+        tokens = jax.block_until_ready(self._encode_rows(padded, params))
         encoded = time.perf_counter()
-        depth = tuple(
-            None
-            if view.depth_shape is None
-            else np.stack([self._depth(view, request) for request in requests])
-            for view in self.compressor.views
-        )
-        reduced, states = jax.block_until_ready(
-            _compress_batch(
-                self.compressor,
-                tuple(current.compressor for current in currents),
-                tokens,
-                depth,
-                tuple(current.attention for current in currents),
-                np.stack([current.chunk for current in currents]),
-                np.array([request.carrying for request in requests], np.bool_),
-            )
-        )
+        reduced, states = jax.block_until_ready(self._compress_rows(padded, tokens))
         compressed = time.perf_counter()
         counts = np.asarray(reduced.num_tokens)[:size]  # one host sync for the whole batch
         buckets = [select_bucket(int(count), self.buckets) for count in counts]
-        results = {}
-        for bucket in sorted(set(buckets)):
-            picked = [i for i in range(size) if buckets[i] == bucket]
-            order = picked + [picked[0]] * (self.max_batch - len(picked))
-            actions, attention, used = _act_batch(
-                self._act_spec(bucket),
-                params,
-                reduced,
-                np.asarray(order, np.int32),
-                np.stack([padded[i].text[0] for i in order]),
-                np.stack([padded[i].text[1] for i in order]),
-                np.uint32(self.seed),
-                np.array([currents[i].episode for i in order], np.int32),
-                np.array([currents[i].call for i in order], np.int32),
-            )
-            actions, used = np.asarray(actions), np.asarray(used)
-            for j, i in enumerate(picked):
-                results[i] = (actions[j], attention[j], used[j])
+        results = self._act_rows(padded, params, reduced, buckets)
         acted = time.perf_counter()
         out = []
         for i, row in enumerate(rows):
@@ -627,21 +585,62 @@ class ServedPolicy:
                 "batch": size,
             }
             actions, attention, used = results[i]
-            reply = self._reply(
-                row.session,
-                row.current,
-                row.request,
-                states[i],
-                actions,
-                attention,
-                used,
-                int(counts[i]),
-                buckets[i],
-                (acted - prepared) * 1e3,
-                stages,
-            )
+            infer_ms = (acted - prepared) * 1e3
+            reply = self._reply(row.session, row.current, row.request, states[i], actions,
+                                attention, used, int(counts[i]), buckets[i], infer_ms, stages)  # fmt: skip
             out.append((row.index, reply))
         return out
+
+    def _encode_rows(self, padded: list[_Row], params):
+        """The served cameras of a padded batch through the image encoder (one call)."""
+        requests = [row.request for row in padded]
+        images = {
+            camera: np.stack([r.images[camera] for r in requests]) for camera in requests[0].images
+        }
+        return models.encode_images(self.spec.model, params, images)
+
+    def _compress_rows(self, padded: list[_Row], tokens):
+        """The compressor step of every robot in a padded batch (``vmap``, one call)."""
+        requests = [row.request for row in padded]
+        currents = [row.current for row in padded]
+        depth = tuple(
+            None
+            if view.depth_shape is None
+            else np.stack([self._depth(view, request) for request in requests])
+            for view in self.compressor.views
+        )
+        return _compress_batch(
+            self.compressor,
+            tuple(current.compressor for current in currents),
+            tokens,
+            depth,
+            tuple(current.attention for current in currents),
+            np.stack([current.chunk for current in currents]),
+            np.array([request.carrying for request in requests], np.bool_),
+        )
+
+    def _act_rows(self, padded: list[_Row], params, reduced: Reduced, buckets: list[int]) -> dict:
+        """The model once per bucket present, each robot on its own bucket (rows padded to
+        `max_batch`); ``{row: (actions, attention, used)}`` for the real rows."""
+        results = {}
+        for bucket in sorted(set(buckets)):
+            picked = [i for i in range(len(buckets)) if buckets[i] == bucket]
+            order = picked + [picked[0]] * (self.max_batch - len(picked))
+            actions, attention, used = _act_batch(
+                self._act_spec(bucket),
+                params,
+                reduced,
+                np.asarray(order, np.int32),
+                np.stack([padded[i].text[0] for i in order]),
+                np.stack([padded[i].text[1] for i in order]),
+                np.uint32(self.seed),
+                np.array([padded[i].current.episode for i in order], np.int32),
+                np.array([padded[i].current.call for i in order], np.int32),
+            )
+            actions, used = np.asarray(actions), np.asarray(used)
+            for j, i in enumerate(picked):
+                results[i] = (actions[j], attention[j], used[j])
+        return results
 
     def _encode(self, request: Request, params):
         images = {camera: image[None] for camera, image in request.images.items()}
@@ -683,15 +682,7 @@ class ServedPolicy:
         )
 
     def _act_spec(self, capacity: int) -> _ActSpec:
-        prune = self.compressor.model_prune(capacity) if self.compressor.kind == MODEL else None
-        return _ActSpec(
-            self.spec.model,
-            self.num_tokens,
-            int(capacity),
-            prune,
-            self.positions,
-            self.proportional_attention,
-        )
+        return _ActSpec(self.call_spec, int(capacity))
 
     # ---- warmup and metadata --------------------------------------------------------------------
 
@@ -753,48 +744,35 @@ class ServedPolicy:
                 self.first_call_tokens = reply["compression"]["image_tokens"]
         if mode != "all":
             return compiled
+        if self.max_batch == 1:
+            return compiled | self._warm_buckets(device, compiled)
+        return compiled | self._warm_batched_buckets(device, compiled)
+
+    def _warm_buckets(self, device, compiled: set[int]) -> set[int]:
+        """The unbatched model call at every bucket not in ``compiled``."""
         session = self.new_session(device)
         request, text = self._prepare(self.example_observation())
         params = self._params(session)
-        if self.max_batch == 1:
-            reduced, _ = self._compress(session, self._encode(request, params), request)
-            for bucket in sorted(set(self.buckets) - compiled):
-                jax.block_until_ready(self._model_call(bucket, reduced, text, 0, 0, params))
-                compiled.add(bucket)
-            return compiled
-        # The batched model call at the other buckets: its inputs as `_infer_rows` builds them.
-        batch = self.max_batch
-        stacked = lambda array, dtype=None: np.stack([np.asarray(array, dtype)] * batch)
-        images = {camera: stacked(image) for camera, image in request.images.items()}
-        depth = tuple(
-            None if view.depth_shape is None else stacked(self._depth(view, request))
-            for view in self.compressor.views
-        )
-        reduced, _ = _compress_batch(
-            self.compressor,
-            (session.compressor,) * batch,
-            models.encode_images(self.spec.model, params, images),
-            depth,
-            (session.attention,) * batch,
-            stacked(session.chunk),
-            stacked(request.carrying, np.bool_),
-        )
-        zeros = np.zeros((batch,), np.int32)
-        for bucket in sorted(set(self.buckets) - compiled):
-            out = _act_batch(
-                self._act_spec(bucket),
-                params,
-                reduced,
-                zeros,
-                stacked(text[0]),
-                stacked(text[1]),
-                np.uint32(self.seed),
-                zeros,
-                zeros,
-            )
-            jax.block_until_ready(out)
-            compiled.add(bucket)
-        return compiled
+        reduced, _ = self._compress(session, self._encode(request, params), request)
+        rest = sorted(set(self.buckets) - compiled)
+        for bucket in rest:
+            jax.block_until_ready(self._model_call(bucket, reduced, text, 0, 0, params))
+        return set(rest)
+
+    def _warm_batched_buckets(self, device, compiled: set[int]) -> set[int]:
+        """The batched model call at every bucket not in ``compiled``, its inputs as
+        `_infer_rows` builds them."""
+        session = self.new_session(device)
+        request, text = self._prepare(self.example_observation())
+        row = _Row(0, session, request, text, session, time.perf_counter())
+        padded = [row] * self.max_batch
+        params = self._params(session)
+        reduced, _ = self._compress_rows(padded, self._encode_rows(padded, params))
+        rest = sorted(set(self.buckets) - compiled)
+        for bucket in rest:
+            results = self._act_rows(padded, params, reduced, [bucket] * self.max_batch)
+            jax.block_until_ready(results)
+        return set(rest)
 
     def metadata(self) -> dict:
         """What the server sends on connect (openpi sends its policy metadata dict)."""
