@@ -199,6 +199,23 @@ class ActionLayout:
             )
 
 
+def _check_views(owner: str, views) -> tuple[ViewSpec, ...]:
+    """``views`` as a tuple of `ViewSpec`: one primary, one token width, unique names."""
+    if isinstance(views, list):
+        views = tuple(views)
+    if not isinstance(views, tuple) or not views or not all(isinstance(v, ViewSpec) for v in views):
+        raise ValueError(f"{owner}.views: expected a tuple of ViewSpec, got {_describe(views)}")
+    roles = [v.role for v in views]
+    if roles.count(PRIMARY) != 1:
+        raise ValueError(f"{owner}.views: exactly one primary view needed, got roles {roles}")
+    if len({v.token_dim for v in views}) != 1:
+        dims = [v.token_dim for v in views]
+        raise ValueError(f"{owner}.views: all views need one token_dim, got {dims}")
+    if len({v.name for v in views}) != len(views):
+        raise ValueError(f"{owner}.views: view names must be unique")
+    return views
+
+
 @dataclasses.dataclass(frozen=True)
 class DepthCacheConfig:
     """Static configuration of DepthCache (hashable; pass as a static argument).
@@ -293,24 +310,7 @@ class DepthCacheConfig:
 
     def __post_init__(self):
         owner = "DepthCacheConfig"
-        views = self.views
-        if isinstance(views, list):
-            views = tuple(views)
-        if (
-            not isinstance(views, tuple)
-            or not views
-            or not all(isinstance(v, ViewSpec) for v in views)
-        ):
-            raise ValueError(f"{owner}.views: expected a tuple of ViewSpec, got {_describe(views)}")
-        set_fields(self, views=views)
-        roles = [v.role for v in views]
-        if roles.count(PRIMARY) != 1:
-            raise ValueError(f"{owner}.views: exactly one primary view needed, got roles {roles}")
-        if len({v.token_dim for v in views}) != 1:
-            dims = [v.token_dim for v in views]
-            raise ValueError(f"{owner}.views: all views need one token_dim, got {dims}")
-        if len({v.name for v in views}) != len(views):
-            raise ValueError(f"{owner}.views: view names must be unique")
+        set_fields(self, views=_check_views(owner, self.views))
         ints = {
             name: check_int(owner, name, getattr(self, name), 1)
             for name in ("warmup_frames", "num_regions", "merge_window", "kmeans_iters")

@@ -243,6 +243,21 @@ def policy_chunk(model, params, text_tokens, text_mask, rgb: tuple, key) -> jax.
     return actions[0, :, :SIM_ACTION_DIM].astype(jnp.float32)
 
 
+def _dart_offset(key: jax.Array, action_noise) -> jax.Array:
+    """``[7]`` a DART-style perturbation of one call's executed actions.
+
+    On a random `NOISY_CALLS` share of the calls, one constant xyz offset of scale
+    ``action_noise`` for the whole executed prefix (a drift the next call must correct); zero
+    otherwise. i.i.d. per-step noise instead keeps the hand from ever settling within the
+    expert's 6 mm alignment tolerance, and the expert itself then never grasps. xyz only: the
+    expert holds roll, pitch and yaw, and grip is a decision, not a drift.
+    """
+    gate_key, noise_key = jax.random.split(key)
+    offset = action_noise * jax.random.normal(noise_key, (SIM_ACTION_DIM,))
+    offset = offset * jnp.asarray([1, 1, 1, 0, 0, 0, 0], jnp.float32)
+    return offset * (jax.random.uniform(gate_key) < NOISY_CALLS)
+
+
 def make_collector(
     bank: TaskBank, model, *, execute: int, num_calls: int, span: float = PROPORTIONAL_SPAN
 ):
@@ -277,16 +292,7 @@ def make_collector(
             own = policy_chunk(model, params, text_tokens, text_mask, obs.rgb, sample_key)
             use_expert = jax.random.uniform(mix_key) < beta
             executed = jnp.where(use_expert, label, own)
-            # DART-style perturbation: on a random NOISY_CALLS share of the calls, one constant
-            # offset for the whole executed prefix (a drift the next call must correct). i.i.d.
-            # per-step noise instead keeps the hand from ever settling within the expert's 6 mm
-            # alignment tolerance, and the expert itself then never grasps.
-            gate_key, noise_key = jax.random.split(noise_key)
-            offset = action_noise * jax.random.normal(noise_key, (SIM_ACTION_DIM,))
-            # xyz only: the expert holds roll, pitch and yaw, and grip is a decision, not a drift
-            offset = offset * jnp.asarray([1, 1, 1, 0, 0, 0, 0], jnp.float32)
-            offset = offset * (jax.random.uniform(gate_key) < NOISY_CALLS)
-            executed = jnp.clip(executed + offset, -1.0, 1.0)
+            executed = jnp.clip(executed + _dart_offset(noise_key, action_noise), -1.0, 1.0)
 
             def act(state, action):
                 state = template.step(state, action)

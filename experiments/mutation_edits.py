@@ -56,6 +56,8 @@ S = "depthcache_jax/sanitize.py"
 SH = "depthcache_jax/sharding.py"
 C = "depthcache_jax/compact.py"
 D = "depthcache_jax/deploy.py"
+R = "depthcache_jax/rollout.py"
+MC = "depthcache_jax/model_call.py"
 T = "depthcache_jax/training.py"
 SP = "depthcache_jax/serve/policy.py"
 SO = "depthcache_jax/serve/observation.py"
@@ -470,18 +472,17 @@ EDITS = [
     # ---- deploy ----
     Edit(
         "deploy",
-        D,
+        R,
         "return jax.random.fold_in(jax.random.fold_in(loop.key, 1 << 20), loop.total_calls)",
         "return jax.random.fold_in(loop.key, loop.total_calls)",
         "noise key not the rollout's",
     ),
     Edit(
-        "deploy",
-        D,
-        "slot = jnp.where(reduced.mask & (rank < capacity), rank, capacity)",
+        "compact",
+        C,
+        "slot = jnp.where(reduced.mask, jnp.minimum(rank, capacity - 1), capacity)",
         "slot = jnp.where(reduced.mask, rank, capacity)",
-        "sizes of overflow tokens scattered",
-        equivalent="ranks >= capacity land in the dropped slot `capacity` or out of range (dropped by the scatter): the same [:capacity]",
+        "sizes of overflow tokens dropped",
     ),
     Edit(
         "deploy",
@@ -519,8 +520,8 @@ EDITS = [
         "episodes ended not summed",
     ),
     Edit(
-        "deploy",
-        D,
+        "model_call",
+        MC,
         "sizes = compact_sizes(reduced, capacity)",
         "sizes = jnp.ones((capacity,), jnp.int32)",
         "proportional attention sizes lost",
@@ -550,8 +551,8 @@ EDITS = [
     Edit(
         "training",
         T,
-        "executed = jnp.clip(executed + offset, -1.0, 1.0)",
-        "executed = executed + offset",
+        "executed = jnp.clip(executed + _dart_offset(noise_key, action_noise), -1.0, 1.0)",
+        "executed = executed + _dart_offset(noise_key, action_noise)",
         "perturbed actions not clipped",
     ),
     Edit(
@@ -737,7 +738,12 @@ TESTS = {
     "loss": ["tests/test_models_loss.py", "tests/test_numerics_reference.py"],
     "sanitize": ["tests/test_sanitize.py", "tests/test_sanitize_values.py"],
     "sharding": ["tests/test_helpers_values.py", "tests/test_sharding.py"],
-    "compact": ["tests/test_helpers_values.py", "tests/test_compact.py"],
+    "compact": [
+        "tests/test_helpers_values.py",
+        "tests/test_compact.py",
+        "tests/test_model_call.py",
+    ],
+    "model_call": ["tests/test_model_call.py", "tests/test_deploy.py"],
     "deploy": ["tests/test_deploy.py"],
     "training": ["tests/test_training_values.py"],
     "serve": ["tests/test_serve_state.py", "tests/test_serve_hostile.py", "tests/test_serve.py"],

@@ -135,6 +135,27 @@ class FeedForward(nn.Module):
         return activations @ linear.astype(self.dtype)
 
 
+def _grouped_attention(q, k, v, attn_mask, key_bias, query_weight):
+    """Grouped-query attention of scaled ``q [B, T, N, H]`` over ``k, v [B, S, K, H]``.
+
+    Returns ``(encoded [B, T, N, H], stat)``: ``stat`` is `Attention`'s query-weighted mean of
+    the probabilities over heads (``[B, S]``), or None without ``query_weight``.
+    """
+    batch, length, heads, head_dim = q.shape
+    kv_heads = k.shape[2]
+    q = q.reshape(batch, length, kv_heads, heads // kv_heads, head_dim)
+    logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.float32)
+    if key_bias is not None:
+        logits = logits + key_bias[:, None, None, None, :].astype(jnp.float32)
+    logits = jnp.where(attn_mask[:, None, None, :, :], logits, BIG_NEG)
+    probs = jax.nn.softmax(logits, axis=-1)
+    stat = None
+    if query_weight is not None:
+        stat = jnp.einsum("bkgts,bt->bs", probs, query_weight.astype(jnp.float32)) / heads
+    encoded = jnp.einsum("bkgts,bskh->btkgh", probs.astype(v.dtype), v)
+    return encoded.reshape(batch, length, heads, head_dim), stat
+
+
 class Attention(nn.Module):
     """Joint multi-query attention over the concatenated tokens of the present experts.
 
@@ -182,19 +203,7 @@ class Attention(nn.Module):
             k = jnp.concatenate([cache[0].astype(k.dtype), k], axis=1)
             v = jnp.concatenate([cache[1].astype(v.dtype), v], axis=1)
 
-        batch, length, heads, _ = q.shape
-        kv_heads = k.shape[2]
-        q = q.reshape(batch, length, kv_heads, heads // kv_heads, head_dim)
-        logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.float32)
-        if key_bias is not None:
-            logits = logits + key_bias[:, None, None, None, :].astype(jnp.float32)
-        logits = jnp.where(attn_mask[:, None, None, :, :], logits, BIG_NEG)
-        probs = jax.nn.softmax(logits, axis=-1)
-        stat = None
-        if query_weight is not None:
-            stat = jnp.einsum("bkgts,bt->bs", probs, query_weight.astype(jnp.float32)) / heads
-        encoded = jnp.einsum("bkgts,bskh->btkgh", probs.astype(v.dtype), v)
-        encoded = encoded.reshape(batch, length, heads, head_dim)
+        encoded, stat = _grouped_attention(q, k, v, attn_mask, key_bias, query_weight)
 
         outputs, start = [], 0
         present = [index for index, x in enumerate(xs) if x is not None]

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import numpy as np
 from PIL import Image
@@ -320,6 +321,17 @@ def _check_generic_cameras(spec: ObservationSpec, images: dict, obs: Mapping) ->
         raise ObservationError(f"image_mask: cameras {unknown} have no image")
 
 
+class _Entries(NamedTuple):
+    """Where an observation's parts are, once its layout is known."""
+
+    layout: str  # "generic" or the spec's layout name
+    images: dict  # camera -> (key, value)
+    depth_key: str
+    depth: Any
+    state_keys: tuple
+    read: list  # the keys the layout reads (the rest is reported as ignored)
+
+
 def parse_observation(obs, spec: ObservationSpec) -> Request:
     """Validates and preprocesses one observation (see the module docstring for the layouts).
 
@@ -331,122 +343,151 @@ def parse_observation(obs, spec: ObservationSpec) -> Request:
     bad_keys = [key for key in obs if not isinstance(key, str)]
     if bad_keys:
         raise ObservationError(f"observation: keys must be strings, got {bad_keys[:3]}")
+    entries = _generic_entries_of(obs, spec) if "image" in obs else _layout_entries(obs, spec)
+    images, boxes = _images(entries.images, spec.image_size)
+    depth, ignored = _depth(obs, spec, entries, boxes)
+    state = _state(obs, spec, entries.state_keys)
+    prompt = _prompt(obs, spec)
+    reset = to_flag("reset", obs["reset"]) if "reset" in obs else False
+    carrying = to_flag("carrying", obs["carrying"]) if "carrying" in obs else False
+    known = set(entries.read) | set(COMMON_KEYS)
+    if entries.layout == "generic":
+        known |= set(GENERIC_KEYS)
+    ignored += sorted(key for key in obs if key not in known)
+    return Request(images, depth, state, prompt, reset, carrying, entries.layout, ignored)
+
+
+def _generic_entries_of(obs, spec: ObservationSpec) -> _Entries:
+    """The generic layout: ``image: {camera: array}``, optional ``depth`` (array or
+    ``{primary: array}``), ``state``."""
+    policy = spec.policy
+    raw_images, depth_value, read = _generic_entries(obs)
+    _check_generic_cameras(spec, raw_images, obs)
+    images = {camera: (f"image/{camera}", raw_images[camera]) for camera in policy.model.cameras}
+    depth_key = "depth"
+    if isinstance(depth_value, Mapping):
+        extra = sorted(set(depth_value) - {policy.primary_camera})
+        if extra:
+            raise ObservationError(
+                f"depth: only the primary camera {policy.primary_camera!r} takes depth, got "
+                f"cameras {extra}"
+            )
+        depth_key = f"depth/{policy.primary_camera}"
+        depth_value = depth_value.get(policy.primary_camera)
+    return _Entries("generic", images, depth_key, depth_value, ("state",), read)
+
+
+def _layout_entries(obs, spec: ObservationSpec) -> _Entries:
+    """The spec's own flat layout (LIBERO, DROID, ALOHA keys)."""
     policy = spec.policy
     layout = policy.layout
-    size = spec.image_size
-    if "image" in obs:
-        layout_name = "generic"
-        raw_images, depth_value, read = _generic_entries(obs)
-        _check_generic_cameras(spec, raw_images, obs)
-        images_by_camera = {
-            camera: (f"image/{camera}", raw_images[camera]) for camera in policy.model.cameras
-        }
-        depth_key = "depth"
-        if isinstance(depth_value, Mapping):
-            extra = sorted(set(depth_value) - {policy.primary_camera})
-            if extra:
-                raise ObservationError(
-                    f"depth: only the primary camera {policy.primary_camera!r} takes depth, got "
-                    f"cameras {extra}"
-                )
-            depth_key = f"depth/{policy.primary_camera}"
-            depth_value = depth_value.get(policy.primary_camera)
-        state_keys = ("state",)
-    else:
-        layout_name = layout.name
-        missing = [key for key, _ in layout.images if key not in obs]
-        missing += [key for key in layout.state if key not in obs]
-        if missing:
-            other = [
-                name
-                for name, candidate in LAYOUTS.items()
-                if name != layout.name and all(key in obs for key, _ in candidate.images)
-            ]
-            hint = (
-                f"; the observation looks like the {other[0].upper()} layout: start the server "
-                "with the matching --config"
-                if other
-                else ""
-            )
-            raise ObservationError(
-                f"{missing[0]}: missing; config {policy.name!r} reads the {layout.name.upper()} "
-                f"layout {[k for k, _ in layout.images] + list(layout.state)} + prompt, or the "
-                f"generic one (image: {{camera: array}}, state, prompt); got keys "
-                f"{sorted(obs)}{hint}"
-            )
-        images_by_camera = {camera: (key, obs[key]) for key, camera in layout.images}
-        depth_key = layout.depth
-        depth_value = obs.get(depth_key)
-        state_keys = layout.state
-        read = [key for key, _ in layout.images] + list(layout.state) + [depth_key]
+    missing = [key for key, _ in layout.images if key not in obs]
+    missing += [key for key in layout.state if key not in obs]
+    if missing:
+        raise _missing_layout_key(obs, spec, missing[0])
+    images = {camera: (key, obs[key]) for key, camera in layout.images}
+    read = [key for key, _ in layout.images] + list(layout.state) + [layout.depth]
+    return _Entries(layout.name, images, layout.depth, obs.get(layout.depth), layout.state, read)
 
-    images = {}
-    boxes = {}
+
+def _missing_layout_key(obs, spec: ObservationSpec, key: str) -> ObservationError:
+    """The error of a flat-layout key that is missing, with a hint when the observation has the
+    keys of another layout."""
+    policy = spec.policy
+    layout = policy.layout
+    other = [
+        name
+        for name, candidate in LAYOUTS.items()
+        if name != layout.name and all(k in obs for k, _ in candidate.images)
+    ]
+    hint = (
+        f"; the observation looks like the {other[0].upper()} layout: start the server "
+        "with the matching --config"
+        if other
+        else ""
+    )
+    return ObservationError(
+        f"{key}: missing; config {policy.name!r} reads the {layout.name.upper()} "
+        f"layout {[k for k, _ in layout.images] + list(layout.state)} + prompt, or the "
+        f"generic one (image: {{camera: array}}, state, prompt); got keys "
+        f"{sorted(obs)}{hint}"
+    )
+
+
+def _images(images_by_camera: dict, size: int) -> tuple[dict, dict]:
+    """Each camera as uint8, resized with pad to the model's size; and per camera its key,
+    original shape and pad box (the depth map is registered to the primary's box)."""
+    images, boxes = {}, {}
     for camera, (key, value) in images_by_camera.items():
         image = to_uint8_image(key, value)
         check_resizable(key, image.shape, size)
         boxes[camera] = (key, image.shape[:2], pad_box(*image.shape[:2], size))
         images[camera] = resize_with_pad(image, size)
+    return images, boxes
 
-    depth = None
-    ignored = []
+
+def _depth(obs, spec: ObservationSpec, entries: _Entries, boxes: dict):
+    """``(depth [S, S] or None, ignored keys)``: the primary camera's depth, registered to its
+    image, when the compressor reads depth; refused when it needs one and none came."""
+    policy = spec.policy
+    depth_key, depth_value = entries.depth_key, entries.depth
     if depth_value is not None and spec.needs_depth:
         raw = to_depth(depth_key, depth_value)
         image_key, image_shape, box = boxes[policy.primary_camera]
-        depth_box = pad_box(*raw.shape, size)
+        depth_box = pad_box(*raw.shape, spec.image_size)
         if any(abs(a - b) > 1 for a, b in zip(depth_box, box)):
             raise ObservationError(
                 f"{depth_key}: shape {raw.shape} has another aspect ratio than {image_key} "
                 f"{image_shape}; the depth map must be registered to the primary camera's image"
             )
-        depth = resize_depth_with_pad(raw, box, size)
-    elif depth_value is not None:
-        ignored.append(depth_key)  # the compressor reads no depth
-    elif spec.needs_depth:
+        return resize_depth_with_pad(raw, box, spec.image_size), []
+    if depth_value is not None:
+        return None, [depth_key]  # the compressor reads no depth
+    if spec.needs_depth:
         raise ObservationError(
             f"{depth_key}: missing; compressor {spec.compressor!r} needs the primary camera's "
             f"depth map ({policy.primary_camera}: z-depth in metres, 0 or NaN = hole, any "
             f"resolution with the image's aspect ratio) under this key; got keys {sorted(obs)}"
         )
+    return None, []
 
+
+def _state(obs, spec: ObservationSpec, state_keys) -> np.ndarray:
+    """The robot state, concatenated over its keys and normalised with the checkpoint's stats."""
     missing_state = [key for key in state_keys if key not in obs]
     if missing_state:
         raise ObservationError(f"{missing_state[0]}: missing (the robot state)")
     state = np.concatenate([to_vector(key, obs[key]) for key in state_keys])
     state_name = "+".join(state_keys)
-    if spec.state_stats is not None:
-        dims = int(np.shape(spec.state_stats.q01)[-1])
-        if state.shape != (dims,):
+    if spec.state_stats is None:
+        if state.shape[0] > spec.policy.model.action_dim:
             raise ObservationError(
-                f"{state_name}: expected shape ({dims},) (the checkpoint's state norm stats), got "
+                f"{state_name}: expected at most {spec.policy.model.action_dim} dims, got "
                 f"{state.shape}"
             )
-        with np.errstate(over="ignore", invalid="ignore"):  # refused below
-            state = np.asarray(normalize(state, spec.state_stats), np.float32)
-        if not np.all(np.isfinite(state)):  # a huge finite state over a narrow quantile range
-            raise ObservationError(
-                f"{state_name}: the state is not finite once normalised with the checkpoint's "
-                f"norm stats (values far outside its q01..q99 range?)"
-            )
-    elif state.shape[0] > policy.model.action_dim:
+        return state
+    dims = int(np.shape(spec.state_stats.q01)[-1])
+    if state.shape != (dims,):
         raise ObservationError(
-            f"{state_name}: expected at most {policy.model.action_dim} dims, got {state.shape}"
+            f"{state_name}: expected shape ({dims},) (the checkpoint's state norm stats), got "
+            f"{state.shape}"
         )
+    with np.errstate(over="ignore", invalid="ignore"):  # refused below
+        state = np.asarray(normalize(state, spec.state_stats), np.float32)
+    if not np.all(np.isfinite(state)):  # a huge finite state over a narrow quantile range
+        raise ObservationError(
+            f"{state_name}: the state is not finite once normalised with the checkpoint's "
+            f"norm stats (values far outside its q01..q99 range?)"
+        )
+    return state
 
+
+def _prompt(obs, spec: ObservationSpec) -> str:
+    """The task instruction, or the server's default prompt."""
     if "prompt" in obs:
-        prompt = to_prompt("prompt", obs["prompt"])
-    elif spec.default_prompt is not None:
-        prompt = spec.default_prompt
-    else:
-        raise ObservationError(
-            "prompt: missing (the task instruction); send it, or start the server with "
-            "--default-prompt"
-        )
-    reset = to_flag("reset", obs["reset"]) if "reset" in obs else False
-    carrying = to_flag("carrying", obs["carrying"]) if "carrying" in obs else False
-
-    known = set(read) | set(COMMON_KEYS)
-    if layout_name == "generic":
-        known |= set(GENERIC_KEYS)
-    ignored += sorted(key for key in obs if key not in known)
-    return Request(images, depth, state, prompt, reset, carrying, layout_name, ignored)
+        return to_prompt("prompt", obs["prompt"])
+    if spec.default_prompt is not None:
+        return spec.default_prompt
+    raise ObservationError(
+        "prompt: missing (the task instruction); send it, or start the server with --default-prompt"
+    )

@@ -84,6 +84,44 @@ def _funnel(xy_err):
     return jnp.clip((xy_err - XY_TOL / 2) / FUNNEL_XY, 0.0, 1.0)
 
 
+def _destination(pos, stage, dest):
+    """``[3]`` where the grasp point of the carried cube goes: its bin spot, or on its support."""
+    spot = jnp.asarray(BIN_CENTER) + jnp.asarray(BIN_SPOTS)[stage]
+    support = pos[jnp.maximum(dest, 0)]
+    return jnp.where(
+        dest == DEST_BIN,
+        jnp.concatenate([spot, jnp.array([BIN_RELEASE_Z])]),
+        support + jnp.array([0.0, 0.0, 2 * CUBE_HALF + 0.004]),
+    )
+
+
+def _carry_target(ee, dest_pt):
+    """Phase 3, carry: lift first when low and far; then fly over the destination while the
+    height follows the funnel (descend as the xy error shrinks)."""
+    d_err = jnp.linalg.norm(ee[:2] - dest_pt[:2])
+    lift_first = (ee[2] < CARRY_Z - 0.02) & (d_err > FUNNEL_XY + XY_TOL)
+    carry_s = _funnel(d_err)
+    return jnp.where(
+        lift_first,
+        jnp.array([ee[0], ee[1], CARRY_Z]),
+        jnp.concatenate([dest_pt[:2], (dest_pt[2] + carry_s * (CARRY_Z - dest_pt[2]))[None]]),
+    )
+
+
+def _approach_target(ee, cube):
+    """Phase 2, approach, centre, descend: ``(target [3], close now)``."""
+    o_err = jnp.linalg.norm(ee[:2] - cube[:2])
+    approach_z = cube[2] + APPROACH_DZ
+    aligned = o_err < XY_TOL
+    rise_first = (ee[2] < approach_z - 0.02) & (o_err > FUNNEL_XY + XY_TOL)
+    approach = jnp.where(
+        rise_first,
+        jnp.array([ee[0], ee[1], approach_z]),
+        jnp.concatenate([cube[:2], (cube[2] + _funnel(o_err) * APPROACH_DZ)[None]]),
+    )
+    return approach, aligned & (jnp.abs(ee[2] - cube[2]) < 0.008)
+
+
 def _waypoint(state: EnvState):
     """The current phase's (grasp-point target [3], gripper command)."""
     scene = load_scene()
@@ -101,39 +139,11 @@ def _waypoint(state: EnvState):
     cube = pos[obj]
     holding = held[obj]
 
-    # Destination of the grasp point for the carried cube.
-    spot = jnp.asarray(BIN_CENTER) + jnp.asarray(BIN_SPOTS)[stage]
-    support = pos[jnp.maximum(dest, 0)]
-    dest_pt = jnp.where(
-        dest == DEST_BIN,
-        jnp.concatenate([spot, jnp.array([BIN_RELEASE_Z])]),
-        support + jnp.array([0.0, 0.0, 2 * CUBE_HALF + 0.004]),
-    )
-
-    # Phase 3: carry. Lift first when low and far; then fly over the destination while the height
-    # follows the funnel (descend as the xy error shrinks).
-    d_err = jnp.linalg.norm(ee[:2] - dest_pt[:2])
-    lift_first = (ee[2] < CARRY_Z - 0.02) & (d_err > FUNNEL_XY + XY_TOL)
-    carry_s = _funnel(d_err)
-    carry = jnp.where(
-        lift_first,
-        jnp.array([ee[0], ee[1], CARRY_Z]),
-        jnp.concatenate([dest_pt[:2], (dest_pt[2] + carry_s * (CARRY_Z - dest_pt[2]))[None]]),
-    )
-
-    # Phase 2: approach, centre, descend, close.
-    o_err = jnp.linalg.norm(ee[:2] - cube[:2])
-    approach_z = cube[2] + APPROACH_DZ
-    aligned = o_err < XY_TOL
-    rise_first = (ee[2] < approach_z - 0.02) & (o_err > FUNNEL_XY + XY_TOL)
-    approach = jnp.where(
-        rise_first,
-        jnp.array([ee[0], ee[1], approach_z]),
-        jnp.concatenate([cube[:2], (cube[2] + _funnel(o_err) * APPROACH_DZ)[None]]),
-    )
-    close_now = aligned & (jnp.abs(ee[2] - cube[2]) < 0.008)
+    carry = _carry_target(ee, _destination(pos, stage, dest))
+    approach, close_now = _approach_target(ee, cube)
 
     # Phase 1: the gripper is (partly) closed but holds nothing useful.
+    o_err = jnp.linalg.norm(ee[:2] - cube[:2])
     closing_on_cube = (
         (o_err < 0.012) & (jnp.abs(ee[2] - cube[2]) < 0.012) & (ap > 2 * CUBE_HALF - 0.012)
     )
