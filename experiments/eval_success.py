@@ -14,6 +14,14 @@ and its own instruction, the scan lasts the longest task's episode, and each tas
 those it gets alone (`evaluate_tasks`). A baseline run at DepthCache's ρ (``--match-rho``) has a
 token count per task, so it compiles per task.
 
+``--latency-mode sync|async --latency-ms 0,50,100`` runs the loop in which the world keeps going
+while the model thinks (docs/latency.md): each latency's seeds are the same scenes, all latencies
+run in one compile per compressor and task (`evaluate_latencies`), and each row (``name@X ms``)
+adds the completion time in simulated seconds (median, p90) and, for ``perturb``, the recovery
+time from the push to the grasp. This is the latency sweep and the extended-scenario table of
+issue 28 (``--tasks sort,perturb --match-rho``: the baselines at DepthCache's ρ of the first
+latency).
+
 ``--devices N`` (default: every device JAX sees) splits the environments over a 1-D mesh of N
 devices (`depthcache_jax.sharding`: ``shard_map`` of ``vmap(rollout)`` per device). A device runs
 its environments as vmaps of ``--chunk`` (default ``⌈seeds / all devices⌉``, the same for every
@@ -31,6 +39,8 @@ Usage:
   JAX_PLATFORMS=cuda python experiments/eval_success.py --seeds 64 \\
       --compressors identity,depthcache,tome_uniform,random,pool2x2,fastv                 # GPU
   JAX_PLATFORMS=cuda python experiments/eval_success.py --seeds 512 --devices 8 ...       # 8 GPUs
+  python experiments/eval_success.py --model policy_cpu --tasks sort,perturb --seeds 64 \
+      --latency-mode async --latency-ms 0,50,100,200 --chunk 16                          # CPU
 """
 
 from __future__ import annotations
@@ -56,7 +66,7 @@ import functools  # noqa: E402
 
 from common import device_tag, run_record, write_results  # noqa: E402
 
-from depthcache_jax import compressors, rollout, sharding, sim  # noqa: E402
+from depthcache_jax import compressors, latency, rollout, sharding, sim  # noqa: E402
 from depthcache_jax.cli import parse_overrides, resolve_loop, shared_checkpoint  # noqa: E402
 
 
@@ -64,17 +74,21 @@ from depthcache_jax.cli import parse_overrides, resolve_loop, shared_checkpoint 
 def batched_rollout(cfg, mesh, chunk: int, per_env_task: bool = False):
     """``vmap(rollout)`` over keys in chunks, split over ``mesh``: jitted once per argument set.
     With ``per_env_task`` the arguments are ``(params, text, key, task)``, the last three per
-    environment (`rollout.TaskSpec`: several tasks in one compile)."""
+    environment (`rollout.TaskSpec`: several tasks in one compile). A loop whose world keeps going
+    while the model thinks (``cfg.latency_mode`` sync or async) takes one more per-environment
+    argument, its `latency.Latency`: several latencies run in one compile."""
+    timed = (0,) if cfg.latency_mode != "off" else ()
     if per_env_task:
-        fn = lambda params, text, key, task: rollout.rollout(cfg, params, text, key, task)  # noqa: E731
-        return sharding.data_parallel(fn, mesh, in_axes=(None, 0, 0, 0), chunk=chunk)
-    return sharding.data_parallel(
-        functools.partial(rollout.rollout, cfg), mesh, in_axes=(None, None, 0), chunk=chunk
-    )
+        fn = lambda params, text, key, task, *lat: rollout.rollout(
+            cfg, params, text, key, task, *lat
+        )  # noqa: E731
+        return sharding.data_parallel(fn, mesh, in_axes=(None, 0, 0, 0, *timed), chunk=chunk)
+    fn = lambda params, text, key, *lat: rollout.rollout(cfg, params, text, key, None, *lat)  # noqa: E731
+    return sharding.data_parallel(fn, mesh, in_axes=(None, None, 0, *timed), chunk=chunk)
 
 
 def rollout_seeds(
-    cfg, params, text, keys, mesh, chunk: int | None = None, tasks=None
+    cfg, params, text, keys, mesh, chunk: int | None = None, tasks=None, lats=None
 ) -> tuple[rollout.StepRecord, dict]:
     """The records of ``vmap(rollout)`` over ``keys`` on ``mesh`` (padding run, then dropped).
 
@@ -85,13 +99,18 @@ def rollout_seeds(
       chunk: environments per vmap; default `sharding.default_chunk` (independent of ``mesh``).
       tasks: optional ``[S]`` stacked `rollout.TaskSpec`, one per environment; then ``text`` is
         per environment too (``[S, L]`` tokens and mask).
+      lats: ``[S]`` stacked `latency.Latency`, one per environment, for a ``cfg`` with a
+        latency mode (required then).
 
     Returns:
       ``(records, timing)``: host `StepRecord` with leading ``[S, num_calls]`` axes; ``timing``
       holds ``compile_s``, ``run_s`` and the padded batch (``rows``, ``per_device``, ``chunk``).
     """
     chunk = sharding.default_chunk(keys.shape[0]) if chunk is None else int(chunk)
+    if (lats is None) != (cfg.latency_mode == "off"):
+        raise ValueError(f"rollout_seeds: latency_mode {cfg.latency_mode!r} with lats={lats!r}")
     per_env = (keys,) if tasks is None else (text, keys, tasks)
+    per_env += () if lats is None else (lats,)
     padded, size = sharding.pad_batch(per_env, mesh, chunk)
     padded = sharding.shard_batch(padded, mesh)
     shared = (params,) if tasks is not None else (params, text)
@@ -152,6 +171,31 @@ def evaluate(
     keys = jax.random.split(jax.random.key(base_seed), seeds)
     records, timing = rollout_seeds(cfg, params, text, keys, mesh, chunk)
     return summarize(cfg, records, timing, mesh, cfg.calls_per_episode)
+
+
+def evaluate_latencies(
+    cfg, params, text, seeds: int, base_seed: int, latency_ms, mesh=None, chunk=None
+) -> dict[float, dict]:
+    """One compressor at several latencies in **one compile**: ``seeds`` environments per
+    latency (the keys `evaluate` gives them, so each latency sees the same scenes), each waiting
+    ``latency_ms`` per model call (`latency.fixed_ms`, converted at the sim's control rate) in
+    ``cfg.latency_mode``. Returns ``{ms: evaluate's summary}``."""
+    if cfg.latency_mode == "off":
+        raise ValueError("evaluate_latencies: cfg.latency_mode is 'off' (the world waits)")
+    mesh = sharding.make_mesh(1) if mesh is None else mesh
+    latency_ms = [float(ms) for ms in latency_ms]
+    keys = jax.random.split(jax.random.key(base_seed), seeds)
+    keys = jax.numpy.concatenate([keys] * len(latency_ms))
+    lats = [latency.fixed_ms(ms) for ms in latency_ms]
+    lats = jax.tree.map(lambda *xs: np.repeat(np.stack(xs), seeds, axis=0), *lats)
+    records, timing = rollout_seeds(cfg, params, text, keys, mesh, chunk, lats=lats)
+    rows = len(latency_ms) * seeds
+    out = {}
+    for index, ms in enumerate(latency_ms):
+        part = jax.tree.map(lambda x, i=index: x[i * seeds : (i + 1) * seeds], records)
+        out[ms] = summarize(cfg, part, timing, mesh, cfg.calls_per_episode, rows=rows)
+        out[ms] |= {"latency_ms": ms, "latency_mode": cfg.latency_mode}
+    return out
 
 
 def evaluate_tasks(
@@ -221,6 +265,36 @@ def summarize(cfg, records, timing, mesh, calls_per_episode: int, rows: int | No
         # Every env runs num_calls calls (one episode, auto-reset after an early success).
         "episodes_per_s": rows / run_s,
         "ms_per_call_per_env": run_s * 1e3 / (rows * cfg.num_calls),
+        **sim_time(records, cfg.task.control_dt),
+    }
+
+
+def sim_time(records, control_dt: float) -> dict:
+    """Episode 0 of each environment in simulated seconds (`rollout.episode_stats`): completion
+    time of the successful ones and push → grasp recovery time (median, p90; NaN when none), and
+    the control steps waited per model call. None where no seed has the event."""
+    seeds = int(records.episode.shape[0])
+    firsts = [
+        rollout.episode_stats(jax.tree.map(lambda x, i=i: x[i], records), control_dt)
+        for i in range(seeds)
+    ]
+    completion = np.array([e["completion_s"][0] for e in firsts], float)
+    recovery = np.array([e["recovery_s"][0] for e in firsts], float)
+
+    def quantiles(values, name):
+        values = values[np.isfinite(values)]
+        if values.size == 0:
+            return {f"{name}_median": None, f"{name}_p90": None}
+        return {
+            f"{name}_median": float(np.median(values)),
+            f"{name}_p90": float(np.percentile(values, 90)),
+        }
+
+    return {
+        **quantiles(completion, "completion_s"),
+        **quantiles(recovery, "recovery_s"),
+        "completion_s_all": [None if not np.isfinite(c) else float(c) for c in completion],
+        "delay_steps_mean": float(np.mean([e["mean_delay"][0] for e in firsts])),
     }
 
 
@@ -266,8 +340,27 @@ def main(argv=None) -> dict:
         help="run depthcache first, then every compressor with a `retention` field (the baselines) "
         "at DepthCache's measured rho for that task, unless --set gives one",
     )
+    parser.add_argument(
+        "--latency-mode",
+        default="off",
+        choices=rollout.LATENCY_MODES,
+        help="off: the world waits for the model; sync: the robot holds still while it thinks; "
+        "async: it executes the previous chunk meanwhile (docs/latency.md)",
+    )
+    parser.add_argument(
+        "--latency-ms",
+        default="0",
+        help="with --latency-mode sync/async: comma-separated ms per model call, all run in one "
+        "compile per compressor and task (rows name@X ms)",
+    )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
+    try:
+        args.latency_ms = [float(x) for x in args.latency_ms.split(",") if x.strip()]
+    except ValueError:
+        parser.error(f"--latency-ms {args.latency_ms!r}: comma-separated numbers of ms")
+    if not args.latency_ms or min(args.latency_ms) < 0:
+        parser.error(f"--latency-ms {args.latency_ms}: need one or more values >= 0")
 
     try:
         mesh = sharding.make_mesh(args.devices, flag="--devices")
@@ -326,7 +419,27 @@ def main(argv=None) -> dict:
         fields = {f.name for f in dataclasses.fields(compressor.config)}
         chosen = {k: v for k, v in overrides.items() if k in fields}
         matched = args.match_rho and "retention" in fields and "retention" not in chosen
-        if matched or len(tasks) == 1:  # a compile per task
+        if args.latency_mode != "off":  # a compile per task, every latency in it
+            for task in tasks:
+                settings = dict(chosen)
+                if matched:  # DepthCache's rho at the first latency
+                    first = results[task.name][f"depthcache@{args.latency_ms[0]:g} ms"]
+                    settings["retention"] = round(first["retention_rho"], 4)
+                cfg = rollout.make_loop_config(
+                    task,
+                    model,
+                    compressor.replace(**settings),
+                    execute=args.execute,
+                    latency_mode=args.latency_mode,
+                )
+                text = rollout.instruction_tokens(cfg)
+                per_ms = evaluate_latencies(
+                    cfg, params, text, args.seeds, args.seed, args.latency_ms, mesh, args.chunk
+                )
+                for ms, r in per_ms.items():
+                    results[task.name][f"{name}@{ms:g} ms"] = r | {"overrides": settings}
+                    report(f"{name}@{ms:g} ms", task.name, r, mesh)
+        elif matched or len(tasks) == 1:  # a compile per task
             for task in tasks:
                 settings = dict(chosen)
                 if matched:
@@ -421,6 +534,10 @@ def report(name: str, task: str, r: dict, mesh) -> None:
     )
 
 
+def _seconds(value) -> str:
+    return "–" if value is None else f"{value:.2f}"
+
+
 def write_task(args, argv, task, model, note, overrides, results: dict, mesh, num_tokens) -> dict:
     """``eval_success_<task>_<device>[_x<N>].{json,md}`` for one task; returns its record."""
     device = jax.devices()[0]
@@ -455,12 +572,16 @@ def write_task(args, argv, task, model, note, overrides, results: dict, mesh, nu
         f"- {num_tokens} image tokens uncompressed; {args.execute} actions per model call",
         "",
         "Success over episode 0 of every seed, with its 95 % Wilson interval; re-inits: eq. (4) "
-        "firings per episode; chunk Δ: mean |a| change between consecutive chunks' overlap. "
+        "firings per episode; chunk Δ: mean |a| change between consecutive chunks' overlap; "
+        "completion: simulated seconds to success (successful seeds), recovery: simulated seconds "
+        "from the push to the grasp (perturb); `name@X ms`: the world kept going X ms per model "
+        f"call ({args.latency_mode}; docs/latency.md). "
         "Compile and run times marked * are one call shared by several tasks (--tasks).",
         "",
         "| compressor | settings | success | 95 % CI | tokens/call | ρ | re-inits/ep | chunk Δ | "
-        "compile s | run s | episodes/s | ms/call/env |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "completion s (median, p90) | recovery s (median) | compile s | run s | episodes/s | "
+        "ms/call/env |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
         settings = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "default"
@@ -470,7 +591,9 @@ def write_task(args, argv, task, model, note, overrides, results: dict, mesh, nu
             f"| {name} | {settings} | {r['successes']}/{r['seeds']} ({r['success_rate']:.2f}) | "
             f"[{low:.2f}, {high:.2f}] | {r['tokens_per_call_mean']:.1f} | "
             f"{r['retention_rho']:.3f} | {r['reinits_per_episode']:.2f} | "
-            f"{r['chunk_change']:.3f} | {r['compile_s']:.1f}{shared} | {r['run_s']:.1f}{shared} | "
+            f"{r['chunk_change']:.3f} | {_seconds(r['completion_s_median'])}, "
+            f"{_seconds(r['completion_s_p90'])} | {_seconds(r['recovery_s_median'])} | "
+            f"{r['compile_s']:.1f}{shared} | {r['run_s']:.1f}{shared} | "
             f"{r['episodes_per_s']:.2f} | {r['ms_per_call_per_env']:.2f} |"
         )
     write_results(stem, result, lines)

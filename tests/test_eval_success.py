@@ -84,3 +84,36 @@ def test_tasks_in_one_compile_keep_their_own_rows(ev):
         assert drop(together[task]) == drop(swapped[task]), task
     a, b = together["pick_place"]["chunk_change"], together["stack"]["chunk_change"]
     assert abs(a - b) > 1e-4, "the tasks' rows must differ, else the swap proves nothing"
+
+
+@pytest.mark.slow
+def test_latencies_run_in_one_compile_and_each_waits_its_own(ev):
+    """`evaluate_latencies`: every latency's seeds in one compiled call, each waiting
+    ⌈ms / control_ms⌉ control steps per model call; 0 ms reproduces the loop that waits (off)."""
+    from models_reference import random_params
+
+    from depthcache_jax import rollout, sim
+    from depthcache_jax.models.config import tiny_config
+
+    model = tiny_config().replace(cameras=("base_0_rgb", "left_wrist_0_rgb"))
+    place = sim.make("pick_place", resolution=16, max_steps=10)  # 2 calls of 5 actions
+    params = random_params(model, seed=2)
+    off = rollout.make_loop_config(place, model, "identity")
+    cfg = rollout.make_loop_config(place, model, "identity", latency_mode="sync")
+    text = rollout.instruction_tokens(cfg)
+    control_ms = 1e3 * place.control_dt
+    slow = 2.5 * control_ms  # 3 control steps per call
+    per_ms = ev.evaluate_latencies(cfg, params, text, 2, 7, [0.0, slow])
+    assert list(per_ms) == [0.0, slow]
+    assert per_ms[0.0]["delay_steps_mean"] == 0.0
+    assert per_ms[slow]["delay_steps_mean"] == float(np.ceil(slow / control_ms)) == 3.0
+    assert {r["latency_mode"] for r in per_ms.values()} == {"sync"}
+    again = ev.evaluate_latencies(cfg, params, text, 2, 7, [slow, 0.0])
+    assert again[0.0]["compile_s"] < 0.5 * per_ms[0.0]["compile_s"]  # no recompile
+    drop = lambda r: {k: v for k, v in r.items() if k not in TIMING_KEYS}  # noqa: E731
+    assert drop(again[slow]) == drop(per_ms[slow])
+    waited = ev.evaluate(off, params, rollout.instruction_tokens(off), 2, 7)
+    for key in ("successes", "tokens_per_call_mean", "chunk_change", "completion_s_all"):
+        assert per_ms[0.0][key] == waited[key], key
+    with pytest.raises(ValueError, match="latency_mode"):
+        ev.evaluate_latencies(off, params, text, 2, 7, [0.0])
