@@ -144,6 +144,12 @@ def test_deployment_loop_compiles_once_per_bucket_and_reports():
         k.startswith("act_compact") and k.split("/")[1] not in map(str, summary["buckets_used"])
         for k in again.traces
     ), again.traces
+    # until_episodes counts every ended episode: two episodes of two calls end after call 4.
+    ended, _ = deploy.run_deployment(
+        cfg, params, text, jax.random.key(1), num_calls=10, until_episodes=2
+    )
+    assert [int(r.episode) for r in ended] == [0, 0, 1, 1]
+    assert [bool(r.done) for r in ended] == [False, True, False, True]
 
 
 def test_the_noise_key_is_the_rollouts_formula():
