@@ -262,6 +262,25 @@ def test_a_state_beyond_float32_is_refused(stats):
         assert np.isfinite(parse_observation(obs, _spec(stats=stats)).state).all()
 
 
+def test_a_depth_beyond_float32_is_refused_and_inf_holes_are_kept():
+    obs = scene_observation(0, 0)
+    depth = obs["observation/depth"].astype(np.float64)
+    obs["observation/depth"] = np.where(np.arange(depth.shape[1]) < 3, 1e300, depth)
+    with pytest.raises(ObservationError, match="observation/depth: depth values beyond float32"):
+        parse_observation(obs, _spec())
+    obs["observation/depth"] = np.where(np.arange(depth.shape[1]) < 3, np.inf, depth)
+    assert parse_observation(obs, _spec()).depth.shape == (32, 32)  # inf was inf already
+
+
+def test_a_prompt_is_bounded_before_it_is_tokenized():
+    obs = scene_observation(0, 0)
+    obs["prompt"] = "pick " * 1000
+    with pytest.raises(ObservationError, match="prompt: 5000 characters, at most 4096"):
+        parse_observation(obs, _spec())
+    obs["prompt"] = "x" * 4096
+    assert parse_observation(obs, _spec()).prompt == "x" * 4096
+
+
 def test_droid_keys_on_a_libero_server_say_so():
     obs = {
         "observation/exterior_image_1_left": np.zeros((16, 16, 3), np.uint8),

@@ -190,7 +190,14 @@ def to_depth(key: str, value) -> np.ndarray:
         raise ObservationError(
             f"{key}: expected float depth in metres, got dtype {depth.dtype}{hint}"
         )
-    return depth.astype(np.float32)
+    with np.errstate(over="ignore"):  # refused below
+        metres = depth.astype(np.float32)
+    if np.isinf(metres).sum() > np.isinf(depth).sum():
+        raise ObservationError(
+            f"{key}: depth values beyond float32's range ({np.finfo(np.float32).max:.3g} m); "
+            "send metres"
+        )
+    return metres
 
 
 def to_vector(key: str, value) -> np.ndarray:
@@ -219,6 +226,11 @@ def to_vector(key: str, value) -> np.ndarray:
     return vector
 
 
+#: The longest prompt accepted, in characters: far above any instruction, and it bounds the
+#: tokenizer's work on one message (the token limit is checked after tokenizing).
+MAX_PROMPT_CHARS = 4096
+
+
 def to_prompt(key: str, value) -> str:
     """``str``, utf-8 ``bytes`` or a 0-d string array → ``str`` (string arrays only in process:
     the wire decoder, `msgpack_numpy`, refuses them)."""
@@ -231,6 +243,11 @@ def to_prompt(key: str, value) -> str:
             raise ObservationError(f"{key}: bytes are not valid utf-8 ({error})") from error
     if not isinstance(value, str):
         raise ObservationError(f"{key}: expected a string, got {_describe(value)}")
+    if len(value) > MAX_PROMPT_CHARS:
+        raise ObservationError(
+            f"{key}: {len(value)} characters, at most {MAX_PROMPT_CHARS} (an instruction; the "
+            "model reads at most its max_token_len tokens of it)"
+        )
     return value
 
 
