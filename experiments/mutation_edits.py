@@ -60,6 +60,7 @@ R = "depthcache_jax/rollout.py"
 MC = "depthcache_jax/model_call.py"
 T = "depthcache_jax/training.py"
 SP = "depthcache_jax/serve/policy.py"
+SSN = "depthcache_jax/serve/session.py"
 SO = "depthcache_jax/serve/observation.py"
 SM = "depthcache_jax/serve/msgpack_numpy.py"
 
@@ -628,7 +629,7 @@ EDITS = [
     # ---- serve: per-robot state, flags, the action cut, the wire decoder ----
     Edit(
         "serve",
-        SP,
+        SSN,
         "key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), episode), call)",
         "key = jax.random.fold_in(jax.random.key(seed), call)",
         "noise not keyed by the episode",
@@ -853,7 +854,8 @@ def main(argv=None) -> None:
 
 def _merge(out: pathlib.Path, files: list[pathlib.Path], argv) -> None:
     """One table from several partial runs: per edit the last run's row, with the first run's
-    status kept as ``first_status`` where a rerun (after tests were added) changed it."""
+    status kept as ``first_status`` where a rerun (after tests were added) changed it. Rows of
+    edits no longer in `EDITS` (retired when the code they targeted moved) are dropped."""
     latest, first, runs = {}, {}, []
     for file in files:
         run = json.loads(file.read_text())
@@ -864,6 +866,10 @@ def _merge(out: pathlib.Path, files: list[pathlib.Path], argv) -> None:
             latest[key] = dict(row, commit=run["commit"])
     order = {(e.module, e.note): i for i, e in enumerate(EDITS)}
     current = {(e.module, e.note): e for e in EDITS}
+    retired = sorted(key for key in latest if key not in current)
+    for key in retired:  # an edit of code that moved: its row in the list now replaces it
+        print(f"merge: dropped the retired edit {key} (no longer in EDITS)")
+        del latest[key]
     for key, row in latest.items():
         if key in current:  # a survivor judged after its run: the reason as the list has it now
             row["equivalent"] = current[key].equivalent
