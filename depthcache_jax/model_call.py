@@ -2,7 +2,7 @@
 
 Every caller runs the model through these functions: the closed loop (`rollout.act`, all N slots
 under a mask), the deployment loop (`deploy.act_compact`, a compacted bucket) and the policy server
-(`serve.policy`, one robot or a ``vmap`` over a batch of robots). What differs between them is
+(`serve.session`, one robot or a ``vmap`` over a batch of robots). What differs between them is
 only where the inputs come from and what happens to the actions afterwards; what the model sees,
 and how its text→image attention returns to the patch slots for the next frame, is written once.
 

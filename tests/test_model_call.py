@@ -2,7 +2,7 @@
 
 The slot maps and the compacted sizes are checked against loops written out in NumPy. The model
 call's argument handling is checked with a recording `models.sample_actions`. Then the closed loop
-(`rollout.act`), the deployment loop (`deploy.act_compact`) and the server (`serve.policy._act_one`,
+(`rollout.act`), the deployment loop (`deploy.act_compact`) and the server (`serve.session._act_one`,
 alone and batched) are run on the same `Reduced`, text and key with the real tiny model: they must
 give the same actions, because they are one path.
 """
@@ -29,7 +29,7 @@ from depthcache_jax.model_call import (  # noqa: E402
 )
 from depthcache_jax.models.config import tiny_config  # noqa: E402
 from depthcache_jax.rollout import instruction_tokens, loop_views, make_loop_config  # noqa: E402
-from depthcache_jax.serve import policy as served  # noqa: E402
+from depthcache_jax.serve import session as served  # noqa: E402
 from depthcache_jax.synthetic import make_episode  # noqa: E402
 from depthcache_jax.types import Reduced  # noqa: E402
 

@@ -2,7 +2,7 @@
 
 `ServedPolicy.infer` carries, per `Session`: the compressor state, the previous call's attention
 and action chunk, and the ``(episode, call)`` pair that keys the sampling noise. The jitted pieces
-(`policy._fresh`, `policy._compress`, `policy._act`) are wrapped here to record what each call
+(`policy._fresh`, `policy._compress`, `policy._act`, from `serve.session`) are wrapped here to record what each call
 hands them (then run as usual), so each test checks the bookkeeping against numbers written out:
 which observation key a flag comes from, the noise and compressor keys of each episode, and that
 the attention and chunk a call returns are what the next call's compressor sees.
@@ -18,6 +18,7 @@ from depthcache_jax import models
 from depthcache_jax.models.normalize import unnormalize
 from depthcache_jax.serve import observation
 from depthcache_jax.serve import policy as policy_module
+from depthcache_jax.serve import session as session_module
 
 
 def test_a_flag_is_a_bool_or_0_or_1_only():
@@ -141,7 +142,7 @@ def test_noise_of_a_call_is_keyed_by_seed_episode_and_call(policy, monkeypatch):
     tokens = policy._encode(request, policy._params(session))
     reduced, _ = policy._compress(session, tokens, request)
     for episode, call in ((0, 0), (0, 3), (2, 1)):
-        policy_module._act_one(
+        session_module._act_one(
             spec, policy._params(session), reduced, text_tokens, text_mask,
             np.uint32(policy.seed), np.int32(episode), np.int32(call),
         )  # fmt: skip

@@ -7,11 +7,16 @@ Per model call (one ``infer``), for one robot's `Session`:
 2. `models.encode_images` (SigLIP + projector) on the served cameras;
 3. the compressor's ``step`` on a `Frame` of those tokens, the primary depth, the session's
    previous attention and action chunk → `Reduced` and the next compressor state;
-4. the bucketed model call of `deploy` (`compact` into the smallest bucket that holds the valid
-   tokens, `models.sample_actions` on them; FastV prunes inside the model); the model's attention
-   is mapped back to the patch slots for the next frame;
+4. the bucketed model call (`model_call.compact_call`: `compact` into the smallest bucket that
+   holds the valid tokens, `models.sample_actions` on them; FastV prunes inside the model); the
+   model's attention is mapped back to the patch slots for the next frame;
 5. on the host: actions unnormalised with the checkpoint's norm stats (openpi's
    ``Unnormalize(use_quantiles=True)``) and cut to the robot's dims.
+
+The server's parts: this class (checks, sessions, batching, replies), `serve.session` (a robot's
+`Session` and the jitted steps of its calls), `serve.observation` (layouts and preprocessing),
+`serve.assets` (tokenizer and norm stats), `serve.server` (the websocket protocol and its worker
+threads) and `serve.msgpack_numpy` (the wire format).
 
 Each jitted piece compiles once per static shape: the encoder and the compressor once, the model
 once per bucket. `ServedPolicy.warmup` compiles all of them before the first client connects, so no
@@ -33,9 +38,7 @@ shape), but within float rounding and with the same token counts.
 
 from __future__ import annotations
 
-import collections
 import concurrent.futures
-import dataclasses
 import functools
 import itertools
 import json
@@ -47,131 +50,49 @@ from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from depthcache_jax import compressors, models, sharding
 from depthcache_jax.compact import make_buckets, select_bucket
 from depthcache_jax.compressors import MODEL, Compressor
 from depthcache_jax.config import DepthCacheConfig
-from depthcache_jax.model_call import CallSpec, compact_call, make_frame
+from depthcache_jax.model_call import CallSpec
 from depthcache_jax.models.normalize import NormStats, unnormalize
 from depthcache_jax.rollout import loop_views
+from depthcache_jax.serve.assets import make_tokenizer, resolve_norm_stats
 from depthcache_jax.serve.observation import (
     ObservationError,
     ObservationSpec,
     Request,
     parse_observation,
 )
+from depthcache_jax.serve.session import (
+    TRACES,
+    Session,
+    _act,
+    _act_batch,
+    _ActSpec,
+    _compress,
+    _compress_batch,
+    _fresh,
+)
 from depthcache_jax.serve.specs import PolicySpec
 from depthcache_jax.types import Reduced
 
+# Re-exported: the server's pieces keep their old import path (`serve.policy.TRACES`, ...), and
+# the methods below look them up here, so a test that patches `policy._act` patches the call.
+__all__ = [
+    "TRACES",
+    "ServedPolicy",
+    "Session",
+    "make_compressor",
+    "make_tokenizer",
+    "needs_depth",
+    "resolve_norm_stats",
+    "summary_line",
+]
+
 logger = logging.getLogger(__name__)
-
-#: Traces per jitted piece of the served path (``"act/<bucket>"`` per bucket).
-TRACES: collections.Counter[str] = collections.Counter()
-
-
-@dataclasses.dataclass
-class Session:
-    """One connection's robot (host-side bookkeeping around device-side state).
-
-    Attributes:
-      compressor: the compressor's state (device arrays).
-      attention: ``[N]`` the previous call's text→image attention per patch slot (device).
-      chunk: ``[H, A_robot]`` float32 the previous call's actions in robot units (host; zeros at
-        an episode start), what DepthCache's wrist machine reads.
-      episode: episodes started on this connection minus one (a ``reset`` increments it).
-      call: model calls in the current episode.
-      calls: model calls on this connection.
-      device: the device its state lives on and its calls run on (None: JAX's default).
-    """
-
-    compressor: Any
-    attention: jax.Array
-    chunk: np.ndarray
-    episode: int = 0
-    call: int = 0
-    calls: int = 0
-    device: Any = None
-
-
-@dataclasses.dataclass(frozen=True)
-class _ActSpec:
-    """Static arguments of one bucket's model call (hashable)."""
-
-    call: CallSpec
-    capacity: int
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _fresh(compressor: Compressor, key: jax.Array):
-    """A new episode's compressor state and zero attention (jitted: placed like later states)."""
-    TRACES["fresh"] += 1
-    state = compressor.init(key) if compressor.randomized else compressor.init()
-    return state, jnp.zeros((sum(v.num_patches for v in compressor.views),), jnp.float32)
-
-
-def _compress_one(compressor: Compressor, state, tokens, depth, attention, chunk, carrying):
-    """One robot's compressor step; ``tokens`` per view ``[n, D]``."""
-    return compressor.step(state, make_frame(tokens, depth, attention, chunk, carrying))
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _compress(compressor: Compressor, state, tokens, depth, attention, chunk, carrying):
-    TRACES["compress"] += 1
-    tokens = tuple(t[0] for t in tokens)
-    return _compress_one(compressor, state, tokens, depth, attention, chunk, carrying)
-
-
-def _stack(rows):
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *rows)
-
-
-def _unstack(tree, size: int) -> tuple:
-    return tuple(jax.tree.map(lambda leaf, i=i: leaf[i], tree) for i in range(size))
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _compress_batch(compressor: Compressor, states, tokens, depth, attentions, chunks, carrying):
-    """`_compress_one` over the robots of a batch: ``states``/``attentions`` one per robot (a
-    tuple), the rest with a leading robot axis. Returns the batched `Reduced` and per robot its
-    next state (a tuple, so a session keeps arrays of its own)."""
-    TRACES["compress_batch"] += 1
-    reduced, new = jax.vmap(functools.partial(_compress_one, compressor))(
-        _stack(states), tokens, depth, jnp.stack(attentions), chunks, carrying
-    )
-    return reduced, _unstack(new, len(states))
-
-
-def _act_one(spec: _ActSpec, params, reduced: Reduced, text_tokens, text_mask, seed, episode, call):
-    """One robot's model call on ``reduced`` compacted into ``spec.capacity`` slots
-    (`model_call.compact_call`); ``(actions [H, A_model], attention [N], used)``. The noise key of call ``call`` of
-    episode ``episode`` is ``fold_in(fold_in(key(seed), episode), call)``."""
-    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), episode), call)
-    text = (text_tokens, text_mask)
-    actions, attention, _, used = compact_call(spec.call, params, text, reduced, spec.capacity, key)
-    return actions, attention, used
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _act(spec: _ActSpec, params, reduced: Reduced, text_tokens, text_mask, seed, episode, call):
-    TRACES[f"act/{spec.capacity}"] += 1
-    return _act_one(spec, params, reduced, text_tokens, text_mask, seed, episode, call)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _act_batch(
-    spec: _ActSpec, params, reduced: Reduced, rows, text_tokens, text_mask, seed, episode, call
-):
-    """`_act_one` for the batch rows ``rows`` of ``reduced`` (all at ``spec.capacity``); the
-    other arguments have a leading axis in ``rows``' order. Attention per row, as a tuple."""
-    TRACES[f"act_batch/{spec.capacity}"] += 1
-    picked = jax.tree.map(lambda leaf: leaf[rows], reduced)
-    actions, attention, used = jax.vmap(
-        functools.partial(_act_one, spec), in_axes=(None, 0, 0, 0, None, 0, 0)
-    )(params, picked, text_tokens, text_mask, seed, episode, call)
-    return actions, _unstack(attention, rows.shape[0]), used
 
 
 class _Row(NamedTuple):
@@ -804,57 +725,6 @@ class ServedPolicy:
                 "note": "image_tokens/rho: a new connection's first call; every reply reports its own",
             },
         }
-
-
-def _openpi_cache() -> pathlib.Path:
-    return pathlib.Path(os.environ.get("OPENPI_DATA_HOME", "~/.cache/openpi")).expanduser()
-
-
-def make_tokenizer(spec: PolicySpec, path: str | os.PathLike | None = None):
-    """The spec's tokenizer, padded to the model's ``max_token_len``."""
-    max_len = spec.model.max_token_len
-    if spec.tokenizer == "builtin":
-        if path is not None:
-            raise ValueError(f"config {spec.name!r} uses the built-in tokenizer; drop --tokenizer")
-        return models.BuiltinTokenizer(max_len)
-    path = pathlib.Path(path) if path else _openpi_cache() / "big_vision/paligemma_tokenizer.model"
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"--tokenizer: PaliGemma's SentencePiece model not found at {path} (openpi downloads "
-            "gs://big_vision/paligemma_tokenizer.model there); pass its path"
-        )
-    return models.SentencePieceTokenizer(str(path), max_len)
-
-
-def resolve_norm_stats(
-    checkpoint: str | os.PathLike | None,
-    asset_id: str | None = None,
-    path: str | os.PathLike | None = None,
-) -> dict[str, NormStats] | None:
-    """The norm stats to serve with (see `ServedPolicy.from_checkpoint`); None for ``"none"`` or
-    a random-weights policy without an explicit file."""
-    if path is not None:
-        if str(path).lower() == "none":
-            return None
-        return models.load_norm_stats(path)
-    if checkpoint is None:
-        return None
-    assets = pathlib.Path(checkpoint).expanduser() / "assets"
-    if asset_id is None:
-        # Asset ids may hold a slash (openpi's pi05_libero: physical-intelligence/libero).
-        found = sorted(p.parent for p in assets.rglob("norm_stats.json")) if assets.is_dir() else []
-        if len(found) != 1:
-            listed = [str(p.relative_to(assets)) for p in found]
-            raise FileNotFoundError(
-                f"{assets}: need exactly one assets/<asset_id>/norm_stats.json (found "
-                f"{listed or 'none'}); pass --asset-id, --norm-stats PATH, or --norm-stats none "
-                "for a policy trained on raw actions"
-            )
-        asset_id = str(found[0].relative_to(assets))
-    file = assets / asset_id / "norm_stats.json"
-    if not file.is_file():
-        raise FileNotFoundError(f"{file}: no norm stats (pass --norm-stats PATH or none)")
-    return models.load_norm_stats(file)
 
 
 def summary_line(policy: ServedPolicy) -> str:
