@@ -1,14 +1,15 @@
 """The main job: ``python -m depthcache_jax`` (or the ``depthcache-jax`` console script).
 
 By default it runs the closed loop on CPU: a few episodes of the MJX tabletop task with the small
-pi0.5-style policy, once per compressor (default: ``identity``, i.e. uncompressed, and
-``depthcache``), through the bucketed deployment loop (`depthcache_jax.deploy`: the model really
+pi0.5-style policy, once per compressor (default: ``identity``, i.e. uncompressed,
+``depthcache`` and ``tome_uniform``), through the bucketed deployment loop (`depthcache_jax.deploy`: the model really
 runs on the compacted tokens). It shows a progress bar, prints a table (tokens per call, retention
 ρ, latency per call, model and compressor time, success, compiles, padding waste) and writes under
 ``--out`` (default ``out/``) an animated GIF of the first DepthCache episode with the token map
 overlaid, the token map of one frame (PNG), tokens over time (PNG) and ``summary.json``. With no
-trained checkpoint (``checkpoints/policy_small_<task>``, see ``experiments/train_policy.py``) the
-policy has random weights and the job says so: success is then meaningless (``--random-weights``
+trained checkpoint (the shipped multi-task ``checkpoints/<model>``, else
+``checkpoints/<model>_<task>``; see ``experiments/train_policy.py`` and `cli.policy`) the policy
+has random weights and the job says so: success is then meaningless (``--random-weights``
 asks for them even where a checkpoint exists). A compressor whose
 defaults do not fit the model is fitted and the job says so (FastV's layer 2 in the 2-layer tiny
 model becomes layer 1); a compressor that fails is reported in the table with its error, the others
