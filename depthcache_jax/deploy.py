@@ -57,6 +57,7 @@ from depthcache_jax.rollout import (
     execute_call,
     init_loop,
     observe_frame,
+    prompt_text,
     sampling_key,
 )
 from depthcache_jax.types import Reduced
@@ -106,6 +107,14 @@ def _observe(cfg: LoopConfig, params, loop: LoopState):
 def observe(cfg: LoopConfig, params, loop: LoopState):
     """Render both cameras and encode them: ``(frame, rgb per camera, carrying)``."""
     return _observe(_canonical(cfg), params, loop)
+
+
+_write_state = jax.jit(prompt_text, static_argnums=0)
+
+
+def _prompt(model, text, env):
+    """`rollout.prompt_text`, jitted; a model without state tokens gets ``text`` (no dispatch)."""
+    return _write_state(model, text, env) if model.state_tokens else text
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -317,13 +326,14 @@ def deploy_step(
     count, nonfinite = (int(x) for x in jax.device_get((reduced.num_tokens, reduced.num_nonfinite)))
     read = time.perf_counter()
     bucket = select_bucket(count, buckets)
+    prompt = _prompt(cfg.model, text, loop.env)
     chunk, attention, kept, used = jax.block_until_ready(
-        act_compact(cfg, params, text, reduced, bucket, sampling_key(loop))
+        act_compact(cfg, params, prompt, reduced, bucket, sampling_key(loop))
     )
     acted = time.perf_counter()
     policy_ms = (acted - observed) * 1e3
     if BACKEND_COMPILES["count"] != compiles_before["count"]:
-        policy_ms = _policy_ms(cfg, params, text, loop, frame, buckets)
+        policy_ms = _policy_ms(cfg, params, prompt, loop, frame, buckets)
     delay = None
     if measured_latency:
         delay = latency.steps_for_ms(policy_ms, cfg.task.control_dt)

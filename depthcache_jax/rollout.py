@@ -215,8 +215,36 @@ def instruction_tokens(cfg: LoopConfig, tokenizer=None, task=None) -> tuple[jax.
     built-in tokenizer)."""
     tokenizer = models.BuiltinTokenizer() if tokenizer is None else tokenizer
     task = loop_task(cfg, task)
-    tokens, mask = tokenizer.encode(task.instruction, max_len=cfg.model.max_token_len)
+    tokens, mask = models.prompt_template(
+        tokenizer, task.instruction, cfg.model.state_tokens, cfg.model.max_token_len
+    )
     return jnp.asarray(tokens, jnp.int32), jnp.asarray(mask, bool)
+
+
+#: The sim robot's state statistics (`sim.STATE_Q01` / `STATE_Q99`, openpi's quantile norm): what
+#: a state-conditioned policy's prompt is normalised with, in the loop, in training and (as the
+#: checkpoint's ``norm_stats.json``) in the server.
+SIM_STATE_STATS = models.NormStats(
+    mean=np.zeros(8, np.float32), std=np.ones(8, np.float32), q01=sim.STATE_Q01, q99=sim.STATE_Q99
+)
+
+
+def prompt_state(model, env: sim.EnvState) -> jax.Array:
+    """``[model.state_tokens]`` the robot's state in ``env`` as the prompt reads it: the first
+    dims of `sim.robot_state`, quantile-normalised with `SIM_STATE_STATS` (``[0]`` for a model
+    without state tokens; ``env`` is then not read)."""
+    if not model.state_tokens:
+        return jnp.zeros((0,), jnp.float32)
+    state = sim.robot_state(sim.tasks.proprio(env.data))
+    return models.normalize(state, SIM_STATE_STATS)[: model.state_tokens]
+
+
+def prompt_text(model, text, env: sim.EnvState) -> tuple[jax.Array, jax.Array]:
+    """The call's prompt: ``text`` (`instruction_tokens`) with `prompt_state` written in by
+    `models.write_state`; ``text`` itself for a model without state tokens."""
+    if not model.state_tokens:
+        return text
+    return models.write_state(*text, prompt_state(model, env))
 
 
 @struct.dataclass
@@ -664,7 +692,7 @@ def loop_step(cfg: LoopConfig, params, text, loop: LoopState) -> tuple[LoopState
     chunk, attention, kept, count = act(
         cfg,
         params,
-        text,
+        prompt_text(cfg.model, text, loop.env),
         reduced.tokens,
         reduced.mask,
         reduced.positions,

@@ -48,6 +48,8 @@ import optax
 from flax import struct
 
 from depthcache_jax import models, sim
+from depthcache_jax.models.tokenizer import NUMERAL_BASE, STATE_BINS
+from depthcache_jax.rollout import prompt_state, prompt_text
 from depthcache_jax.sim import tasks as sim_tasks
 from depthcache_jax.sim.experts import PROPORTIONAL_SPAN, expert_chunk
 from depthcache_jax.sim.scene import CUBE_HALF
@@ -108,8 +110,11 @@ def make_task_bank(
     max_token_len: int,
     max_steps: int | None = None,
     tokenizer=None,
+    state_dims: int = 0,
 ) -> TaskBank:
-    """A `TaskBank` of ``names`` rendered at ``resolution`` with instructions of ``max_token_len``."""
+    """A `TaskBank` of ``names`` rendered at ``resolution`` with instructions of ``max_token_len``
+    (with a placeholder state of ``state_dims`` for `models.write_state`: a model's
+    ``state_tokens``)."""
     if not names:
         raise ValueError("make_task_bank: names is empty")
     unknown = sorted(set(names) - set(sim.TASK_NAMES))
@@ -119,7 +124,9 @@ def make_task_bank(
     tasks = tuple(sim.make(n, resolution=resolution, max_steps=max_steps) for n in names)
     text = []
     for task in tasks:
-        tokens, mask = tokenizer.encode(task.instruction, max_len=max_token_len)
+        tokens, mask = models.prompt_template(
+            tokenizer, task.instruction, state_dims, max_token_len
+        )
         text.append((tuple(int(x) for x in tokens), tuple(bool(x) for x in mask)))
     return TaskBank(names=tuple(names), tasks=tasks, text=tuple(text))
 
@@ -203,12 +210,15 @@ class Samples:
       task: ``[..]`` int32 task id into the `TaskBank`.
       aux: ``[.., 1 + cubes, 3]`` float32 `scene_targets` of that state (the auxiliary head's
         labels; the policy itself never sees them).
+      state: ``[.., model.state_tokens]`` float32 the normalised robot state the prompt reads
+        (`rollout.prompt_state`; zero dims for a model without state tokens).
     """
 
     rgb: tuple[jax.Array, ...]
     chunk: jax.Array
     task: jax.Array
     aux: jax.Array
+    state: jax.Array
 
 
 @struct.dataclass
@@ -289,7 +299,9 @@ def make_collector(
             obs = template.observe(env)
             targets = scene_targets(template.scene, env)
             label = expert_chunk(env, sample_key, horizon, span)
-            own = policy_chunk(model, params, text_tokens, text_mask, obs.rgb, sample_key)
+            robot = prompt_state(model, env)  # what the prompt reads now, before the chunk runs
+            prompt = prompt_text(model, (text_tokens, text_mask), env)
+            own = policy_chunk(model, params, *prompt, obs.rgb, sample_key)
             use_expert = jax.random.uniform(mix_key) < beta
             executed = jnp.where(use_expert, label, own)
             executed = jnp.clip(executed + _dart_offset(noise_key, action_noise), -1.0, 1.0)
@@ -310,7 +322,7 @@ def make_collector(
                 episode=episode,
                 error=stage_error(template.scene, env),
             )
-            sample = Samples(rgb=tuple(obs.rgb), chunk=label, task=task_id, aux=targets)
+            sample = Samples(tuple(obs.rgb), chunk=label, task=task_id, aux=targets, state=robot)
             nxt_env = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh(episode + 1), env)
             carry = (nxt_env, jnp.where(done, episode + 1, episode), jnp.where(done, 0, call))
             return carry, (sample, stats)
@@ -362,7 +374,7 @@ def summarize(stats: EpisodeStats, names: tuple[str, ...]) -> dict:
 
 def flatten(samples: Samples) -> Samples:
     """``[T, B, ...]`` → ``[T·B, ...]`` on every leaf."""
-    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), samples)
+    return jax.tree.map(lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:]), samples)
 
 
 @struct.dataclass
@@ -458,6 +470,34 @@ def sincos_posemb(rows: int, cols: int, width: int, temperature: float = 10_000.
     return table[None].astype(np.float32)
 
 
+def numeral_table(width: int) -> np.ndarray:
+    """``[256, width]`` float32 embedding rows of the state bins' numerals: sin and cos of the bin
+    index at ``width / 2`` geometric frequencies from 1 to 1/256 radian per bin, times √2 (the
+    embedding table's unit variance; ``width`` even).
+
+    Neighbouring bins start close and far ones apart, so a policy can read its state's value
+    linearly from the first update instead of learning 256 unrelated rows.
+    """
+    if width % 2:
+        raise ValueError(f"numeral_table: width must be even, got {width}")
+    omega = np.geomspace(1.0, 1.0 / STATE_BINS, width // 2)
+    angle = np.arange(STATE_BINS)[:, None] * omega[None]
+    return (np.sqrt(2.0) * np.concatenate([np.sin(angle), np.cos(angle)], axis=1)).astype(
+        np.float32
+    )
+
+
+def init_state_numerals(params: dict) -> dict:
+    """``params`` with the built-in vocabulary's numeral rows (ids ``NUMERAL_BASE`` + bin) of the
+    text embedding set to `numeral_table` (the start of a state-conditioned policy)."""
+    llm = params["PaliGemma"]["llm"]
+    table = llm["embedder"]["input_embedding"]
+    base, rows = NUMERAL_BASE, STATE_BINS
+    numerals = jnp.asarray(numeral_table(table.shape[-1]), table.dtype)
+    embedder = dict(llm["embedder"], input_embedding=table.at[base : base + rows].set(numerals))
+    return dict(params, PaliGemma=dict(params["PaliGemma"], llm=dict(llm, embedder=embedder)))
+
+
 def init_policy_params(model, key: jax.Array, posemb: str = "sincos") -> dict:
     """`models.init_params` for training from scratch, with SigLIP's learned ``pos_embedding``
     started at the 2-D sin-cos table (``posemb="sincos"``) instead of small noise (``"normal"``).
@@ -468,6 +508,8 @@ def init_policy_params(model, key: jax.Array, posemb: str = "sincos") -> dict:
     cube); a grid-aware start gives every patch its place from the first update.
     """
     params = models.init_params(model, key)
+    if model.state_tokens:
+        params = init_state_numerals(params)
     if posemb == "normal":
         return params
     if posemb != "sincos":
@@ -573,6 +615,16 @@ def augment(rgb: jax.Array, key: jax.Array, shift: int) -> jax.Array:
     return jax.vmap(crop)(padded, offsets)
 
 
+def batch_prompts(model, text, task, state) -> tuple[jax.Array, jax.Array]:
+    """``(tokens [B, L], mask [B, L])``: each sample's prompt, its task's instruction (``text``
+    per task id, indexed by ``task`` ``[B]``) with its recorded ``state`` ``[B, D]`` written in
+    (`models.write_state`) when the model reads the state."""
+    tokens, mask = text[0][task], text[1][task]
+    if not model.state_tokens:
+        return tokens, mask
+    return jax.vmap(models.write_state)(tokens, mask, state)
+
+
 @functools.partial(jax.jit, static_argnames=("model", "optimizer", "batch", "ema_decay", "shift"))
 def train_step(
     model,
@@ -621,11 +673,12 @@ def train_step(
     task = samples.task[index]
     chunk = samples.chunk[index]
     targets = samples.aux[index]
+    text_tokens, text_mask = batch_prompts(model, text, task, samples.state[index])
 
     def objective(trained):
         params, head = trained
         flow, aux = loss_terms(
-            model, params, head, rgb, chunk, text[0][task], text[1][task], loss_key, targets,
+            model, params, head, rgb, chunk, text_tokens, text_mask, loss_key, targets,
             pad_weight,
         )  # fmt: skip
         return flow + aux_weight * aux, (flow, aux)

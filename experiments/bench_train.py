@@ -46,6 +46,7 @@ def synthetic_dataset(model, rows: int, seed: int = 0):
         chunk=chunk,
         task=jnp.asarray(rng.integers(0, 4, rows), jnp.int32),
         aux=jnp.zeros((rows, 4, 3), jnp.float32),
+        state=jnp.asarray(rng.uniform(-1, 1, (rows, model.state_tokens)), jnp.float32),
     )
     length = model.max_token_len
     text = (

@@ -71,7 +71,7 @@ sys.path.insert(0, str(ROOT))
 
 from common import provenance  # noqa: E402
 
-from depthcache_jax import models, sim, training  # noqa: E402
+from depthcache_jax import models, rollout, sim, training  # noqa: E402
 
 DEFAULT_ROUNDS = "1:0.3:1500,0.7:0.15:1200,0.4:0.1:1200,0.2:0.05:1200,0:0:1400"
 
@@ -101,14 +101,33 @@ def checkpoint_dir(path: str):
 def load_initial(path: str, model) -> tuple[dict, dict | None]:
     """``(params, head)`` of the checkpoint at ``path`` (directory or ``.tar``): float32 params,
     and the auxiliary head saved with them (None if the run had none). Both are read into memory,
-    so an unpacked ``.tar`` leaves nothing behind."""
+    so an unpacked ``.tar`` leaves nothing behind. A checkpoint trained without the state in its
+    prompt (``policy.json``'s ``state_tokens``, 0 when absent) continuing as a state-conditioned
+    ``model`` gets its numeral rows started at `training.numeral_table` (they never trained)."""
     with checkpoint_dir(path) as folder:
-        params = models.load_openpi_params(folder, model, dtype=jnp.float32)
+        params = models.load_openpi_params(folder, model, dtype=jnp.float32, check_state=False)
         head = None
         if (folder / HEAD_FILE).exists():
             with np.load(folder / HEAD_FILE) as saved:
                 head = {k: jnp.asarray(saved[k]) for k in saved.files}
+        info = folder / "policy.json"
+        trained_state = json.loads(info.read_text()).get("state_tokens", 0) if info.exists() else 0
+    if model.state_tokens and not trained_state:
+        params = training.init_state_numerals(params)
     return params, head
+
+
+def write_norm_stats(out: pathlib.Path) -> None:
+    """``<out>/assets/sim/norm_stats.json`` (openpi's layout), for ``serve``: the sim state's
+    bounds (`rollout.SIM_STATE_STATS`) and the identity for the sim's 7 actions (already in
+    [-1, 1]: q01 = -1, q99 = 1)."""
+    stats = rollout.SIM_STATE_STATS
+    actions = {"mean": [0.0] * 7, "std": [1.0] * 7, "q01": [-1.0] * 7, "q99": [1.0] * 7}
+    state = {k: np.asarray(getattr(stats, k)).tolist() for k in ("mean", "std", "q01", "q99")}
+    folder = out / "assets" / "sim"
+    folder.mkdir(parents=True, exist_ok=True)
+    body = {"norm_stats": {"state": state, "actions": actions}}
+    (folder / "norm_stats.json").write_text(json.dumps(body, indent=2) + "\n")
 
 
 def round_deadline(time_left: float, steps_left: list[int], reserve: float) -> float:
@@ -297,6 +316,12 @@ def main(argv=None) -> dict:
         default=1.0,
         help="weight of the zero-padded action dims 7..31 in the flow loss (1: openpi's mean)",
     )
+    parser.add_argument(
+        "--state-tokens",
+        type=int,
+        default=None,
+        help="robot-state dims in the prompt (ModelConfig.state_tokens; default: the preset's)",
+    )
     parser.add_argument("--small", action="store_true", help="CPU smoke run: tiny sizes")
     args = parser.parse_args(argv)
     names = tuple(n.strip() for n in args.tasks.split(",") if n.strip())
@@ -313,6 +338,8 @@ def main(argv=None) -> dict:
     model = models.get_config(args.model)
     if args.model == "tiny":
         model = model.replace(cameras=model.cameras[:2])
+    if args.state_tokens is not None:
+        model = model.replace(state_tokens=args.state_tokens)
     saved_model = model
     model = model.replace(dtype=args.dtype, runtime=args.runtime)  # params stay float32
     start_all = time.perf_counter()
@@ -321,6 +348,7 @@ def main(argv=None) -> dict:
         resolution=model.vision.image_size,
         max_token_len=model.max_token_len,
         max_steps=max_steps,
+        state_dims=model.state_tokens,
     )
     table = bank.arrays()
     text = (table["text_tokens"], table["text_mask"])
@@ -340,6 +368,7 @@ def main(argv=None) -> dict:
     info = {
         "provenance": provenance(),
         "config": model.name,
+        "state_tokens": model.state_tokens,
         "tasks": list(names),
         "task_weights": weights,
         "instructions": {t.name: t.instruction for t in bank.tasks},
@@ -383,6 +412,8 @@ def main(argv=None) -> dict:
             wall_s=round(time.perf_counter() - start_all, 1),
         )
         models.save_params(out, state.ema, overwrite=True)
+        if model.state_tokens:
+            write_norm_stats(out)
         (out / HEAD_FILE).unlink(missing_ok=True)
         if state.head is not None:
             np.savez(out / HEAD_FILE, **jax.device_get(state.head))

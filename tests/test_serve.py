@@ -380,8 +380,9 @@ def test_state_goes_into_the_prompt_only_where_the_config_says():
     policy = tiny_policy()
     state = np.linspace(-1, 1, 8, dtype=np.float32)
     without = policy.tokenize("pick up the red cube", None)
+    model = policy.spec.model.replace(state_tokens=8)
     droid = serve.ServedPolicy(
-        dataclasses.replace(policy.spec, state_in_prompt=True), policy.params,
+        dataclasses.replace(policy.spec, state_in_prompt=True, model=model), policy.params,
         policy.compressor, policy.tokenizer,
     )  # fmt: skip
     tokens, mask = droid.tokenize("pick up the red cube", state)
@@ -606,3 +607,8 @@ def test_serve_defaults_to_the_shipped_checkpoint_of_its_config(tmp_path, monkey
     given = argparse.Namespace(checkpoint=None, norm_stats="stats.json")
     use_shipped(given, "policy_cpu")
     assert given.norm_stats == "stats.json"  # an explicit --norm-stats is kept
+    # A state-conditioned policy ships its state's bounds under assets/: served with them.
+    (tmp_path / "policy_cpu" / "assets" / "sim").mkdir(parents=True)
+    found = argparse.Namespace(checkpoint=None, norm_stats=None)
+    use_shipped(found, "policy_cpu")
+    assert found.checkpoint == str(tmp_path / "policy_cpu") and found.norm_stats is None

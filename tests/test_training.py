@@ -18,14 +18,21 @@ CALLS = 3
 
 @pytest.fixture(scope="module")
 def model():
+    """The tiny model reading the robot's state in its prompt (pi0.5's discrete state input), as
+    ``policy_cpu``: the collector and `train_step` then run the state path (`train_policy --small`
+    below runs the stateless one)."""
     config = models.get_config("tiny")
-    return config.replace(cameras=config.cameras[:2])
+    return config.replace(cameras=config.cameras[:2], state_tokens=8)
 
 
 @pytest.fixture(scope="module")
 def bank(model):
     return training.make_task_bank(
-        NAMES, resolution=model.vision.image_size, max_token_len=model.max_token_len, max_steps=10
+        NAMES,
+        resolution=model.vision.image_size,
+        max_token_len=model.max_token_len,
+        max_steps=10,
+        state_dims=model.state_tokens,
     )
 
 
@@ -67,7 +74,7 @@ def test_task_bank_text_is_each_instruction(bank, model):
     tokenizer = models.BuiltinTokenizer()
     table = bank.arrays()
     for index, task in enumerate(bank.tasks):
-        tokens, mask = tokenizer.encode(task.instruction, max_len=model.max_token_len)
+        tokens, mask = tokenizer.encode(task.instruction, np.zeros(8), max_len=model.max_token_len)
         np.testing.assert_array_equal(table["text_tokens"][index], tokens)
         np.testing.assert_array_equal(table["text_mask"][index], mask)
     assert [bool(x) for x in table["perturb"]] == [n == "perturb" for n in NAMES]
@@ -93,6 +100,33 @@ def test_expert_round_labels_are_the_expert_chunk_of_the_recorded_state(bank, co
         for camera in range(2):
             np.testing.assert_array_equal(samples.rgb[camera][0, env], rgb[camera])
     np.testing.assert_array_equal(samples.task, np.broadcast_to(ids, (CALLS, len(ids))))
+
+
+def _host_state(env):
+    """The prompt's state of ``env`` on the host: LIBERO's layout, openpi's normalisation."""
+    qpos = np.asarray(env.data.qpos)
+    aperture = float(sim.tasks.aperture(env.data))
+    state = np.asarray([*qpos[0:3], 0, 0, qpos[3], aperture / 2, -aperture / 2], np.float32)
+    return (state - sim.STATE_Q01) / (sim.STATE_Q99 - sim.STATE_Q01 + 1e-6) * 2 - 1
+
+
+def test_samples_record_the_state_the_images_were_taken_in(bank, collected, model):
+    """Call 0's state is the reset's (not the state after the chunk ran), call 1's the state the
+    first call's chunk left; the prompts of a batch are the host tokenizer's with those states."""
+    _, ids, keys, (samples, _), _ = collected
+    reset = jax.jit(training.reset_task, static_argnums=0)
+    tokenizer = models.BuiltinTokenizer()
+    for env_index in range(len(ids)):
+        env = reset(bank, ids[env_index], jax.random.fold_in(keys[env_index], 0))
+        np.testing.assert_allclose(samples.state[0, env_index], _host_state(env), atol=1e-6)
+    assert not np.allclose(samples.state[0], samples.state[1])  # the hand moved in between
+    text = (bank.arrays()["text_tokens"], bank.arrays()["text_mask"])
+    tokens, _ = training.batch_prompts(model, text, ids, samples.state[1])
+    for row, task in enumerate(np.asarray(ids)):
+        want, _ = tokenizer.encode(
+            bank.tasks[task].instruction, samples.state[1, row], max_len=tokens.shape[1]
+        )
+        np.testing.assert_array_equal(tokens[row], want)
 
 
 def test_policy_round_executes_the_policy_but_records_expert_labels(collected):
@@ -269,11 +303,17 @@ def test_sincos_posemb_encodes_row_and_column():
 
 
 def test_init_policy_params_changes_only_the_position_embedding(model, params):
+    """...and, for a model reading its state, the numerals' rows (`init_state_numerals`)."""
     fresh = training.init_policy_params(model, jax.random.key(0))
     same = training.init_policy_params(model, jax.random.key(0), posemb="normal")
     assert jax.tree.structure(fresh) == jax.tree.structure(params)
     chex_equal = lambda a, b: jax.tree.map(np.testing.assert_array_equal, a, b)
-    chex_equal(same, params)
+    chex_equal(same, training.init_state_numerals(params))
+    stateless = training.init_policy_params(
+        model.replace(state_tokens=0), jax.random.key(0), "normal"
+    )
+    chex_equal(stateless, params)
+    params = training.init_state_numerals(params)
     side = model.vision.image_size // model.vision.patch_size
     posemb = fresh["PaliGemma"]["img"]["pos_embedding"]
     assert posemb.dtype == params["PaliGemma"]["img"]["pos_embedding"].dtype
@@ -321,6 +361,7 @@ def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_pa
 
     trained = jax.tree.map(lambda x: x + 0.5, params)
     models.save_params(tmp_path / "policy_small", trained)
+    (tmp_path / "policy_small" / "policy.json").write_text('{"state_tokens": 8}')
     with tarfile.open(tmp_path / "run.tar", "w") as archive:
         archive.add(tmp_path / "policy_small", arcname="policy_small")
     for source in (tmp_path / "run.tar", tmp_path / "policy_small"):
@@ -332,6 +373,10 @@ def test_train_policy_init_continues_from_a_checkpoint_tar(model, params, tmp_pa
         for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(trained), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
             assert a.dtype == jnp.float32
+    # A run trained without the state in its prompt continues with the numerals' rows started.
+    (tmp_path / "policy_small" / "policy.json").write_text('{"state_tokens": 0}')
+    restored, _ = train_policy.load_initial(str(tmp_path / "policy_small"), model)
+    jax.tree.map(np.testing.assert_array_equal, restored, training.init_state_numerals(trained))
     # A run with an auxiliary head saves it next to the params, and --init brings it back.
     head = training.init_aux_head(model, jax.random.key(2))
     np.savez(tmp_path / "policy_small" / train_policy.HEAD_FILE, **head)

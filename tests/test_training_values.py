@@ -19,6 +19,8 @@ from flax import struct
 from depthcache_jax import models, training
 
 HORIZON, EXECUTE, MAX_STEPS, CALLS = 4, 2, 4, 5
+#: A hashable model config for `train_step`'s static argument where `loss_terms` is replaced.
+STATELESS = models.get_config("tiny")
 EXPERT, POLICY = 0.1, -0.2  # every entry of the expert's and of the policy's chunk
 
 
@@ -68,7 +70,7 @@ def collector(monkeypatch):
         "policy_chunk",
         lambda model, params, tokens, mask, rgb, key: jnp.full((HORIZON, 7), POLICY),
     )
-    model = types.SimpleNamespace(action_horizon=HORIZON)
+    model = types.SimpleNamespace(action_horizon=HORIZON, state_tokens=0)
     ids = jnp.zeros(3, jnp.int32)
     keys = jax.random.split(jax.random.key(0), 3)
     runs = {}
@@ -151,6 +153,7 @@ def _dataset(count=4):
         chunk=jnp.zeros((count, HORIZON, 7)),
         task=jnp.zeros(count, jnp.int32),
         aux=jnp.zeros((count, 1, 3)),
+        state=jnp.zeros((count, 0)),
     )
     return training.Dataset(samples=samples, size=jnp.int32(count))
 
@@ -171,7 +174,7 @@ def test_ema_is_decay_e_plus_one_minus_decay_p_with_warmup(monkeypatch):
         text = (jnp.zeros((1, 2), jnp.int32), jnp.ones((1, 2), bool))
         for t in range(25):
             state, _ = step(
-                None, optimizer, state, _dataset(), text, jax.random.key(t), batch=2,
+                STATELESS, optimizer, state, _dataset(), text, jax.random.key(t), batch=2,
                 ema_decay=ema_decay,
             )  # fmt: skip
             decay = min(ema_decay, (1.0 + t) / (10.0 + t))
@@ -200,7 +203,7 @@ def test_train_step_draws_only_filled_rows(monkeypatch):
     text = (jnp.zeros((1, 2), jnp.int32), jnp.ones((1, 2), bool))
     for t in range(4):
         state, _ = training.train_step.__wrapped__(
-            None, optimizer, state, data, text, jax.random.key(t), batch=16
+            STATELESS, optimizer, state, data, text, jax.random.key(t), batch=16
         )
     assert set(drawn) == {0.0, 1.0, 2.0}  # 64 draws: every filled row, no unfilled one
 

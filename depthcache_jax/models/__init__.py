@@ -53,6 +53,9 @@ from depthcache_jax.models.tokenizer import (
     SentencePieceTokenizer,
     Tokenizer,
     encode_batch,
+    prompt_template,
+    state_bins,
+    write_state,
 )
 
 __all__ = [
@@ -81,8 +84,11 @@ __all__ = [
     "pad_to_dim",
     "prefix_positions",
     "prepare_params",
+    "prompt_template",
     "random_params",
     "sample_actions",
     "save_params",
+    "state_bins",
     "unnormalize",
+    "write_state",
 ]

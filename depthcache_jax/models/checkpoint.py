@@ -84,8 +84,31 @@ def _params_dir(path: str | pathlib.Path) -> pathlib.Path:
     return path / "params" if (path / "params").is_dir() else path
 
 
+def check_prompt_state(path: str | pathlib.Path, config: ModelConfig) -> None:
+    """Raises `CheckpointError` when the checkpoint's ``policy.json`` (a run of ours; openpi's
+    checkpoints have none) records a different ``state_tokens`` (0 when absent) than ``config``:
+    the policy would read a prompt it was not trained on."""
+    import json
+
+    folder = pathlib.Path(path).expanduser().resolve()
+    folder = folder.parent if folder.name == "params" else folder
+    info = folder / "policy.json"
+    if not info.is_file():
+        return
+    trained = int(json.loads(info.read_text()).get("state_tokens", 0))
+    if trained != config.state_tokens:
+        raise CheckpointError(
+            f"{folder}: trained with {trained} state tokens in its prompt (policy.json), config "
+            f"{config.name!r} has state_tokens={config.state_tokens}"
+        )
+
+
 def load_openpi_params(
-    path: str | pathlib.Path, config: ModelConfig, dtype: jnp.dtype | str | None = None
+    path: str | pathlib.Path,
+    config: ModelConfig,
+    dtype: jnp.dtype | str | None = None,
+    *,
+    check_state: bool = True,
 ) -> dict:
     """Restores an openpi (or `save_params`) checkpoint and checks it against ``config``'s tree.
 
@@ -96,17 +119,21 @@ def load_openpi_params(
       dtype: dtype of every restored leaf. None means the config's compute dtype: bfloat16 for
         pi05 (openpi restores bf16 at inference) and float32 for tiny. Pass ``jnp.float32`` to
         resume training of a full-size model.
+      check_state: `check_prompt_state` first (False: a training run that changes the prompt).
 
     Returns:
       the nested params dict, on the default device.
 
     Raises:
       CheckpointError: the directory is not a readable orbax checkpoint (names the directory), or
-        the tree differs from the model's (names the first differing key path and both shapes).
+        the tree differs from the model's (names the first differing key path and both shapes),
+        or its ``policy.json`` records other state tokens (`check_prompt_state`).
     """
     given = pathlib.Path(path).expanduser()
     if not given.exists():
         raise CheckpointError(f"{given}: the checkpoint path does not exist")
+    if check_state:
+        check_prompt_state(given, config)
     directory = _params_dir(path)
     if not directory.is_dir():
         raise CheckpointError(f"{directory}: not a directory (expected a checkpoint folder)")

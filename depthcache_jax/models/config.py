@@ -122,6 +122,10 @@ class ModelConfig:
       euler_loop: the fast runtime's Euler loop: ``"scan"`` (a ``lax.scan`` over the steps around
         the unrolled layers), ``"unrolled"`` (straight-line code, one flat graph; pi0.5 compiled
         12× longer on a CPU) or ``"auto"`` (the default: currently ``"scan"``).
+      state_tokens: robot-state dims written into the prompt as discrete tokens (pi0.5's
+        discrete state input, one 256-bin numeral per dim: `models.write_state`); 0: none
+        (pi05_libero). The closed loop and the training collector write the sim's state
+        (`sim.robot_state`); the server writes the client's (`serve.specs.PolicySpec`).
     """
 
     name: str = "pi05"
@@ -142,8 +146,10 @@ class ModelConfig:
     runtime: Literal["fast", "reference"] = "fast"
     attention_impl: Literal["auto", "xla", "cudnn"] = "auto"
     euler_loop: Literal["auto", "unrolled", "scan"] = "auto"
+    state_tokens: int = 0
 
     def __post_init__(self):
+        self._check_prompt()
         first, second = self.prefix_expert, self.action_expert
         for field in ("depth", "num_heads", "num_kv_heads", "head_dim"):
             if getattr(first, field) != getattr(second, field):
@@ -191,6 +197,13 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig {self.name!r}: attention_impl must be 'auto', 'xla' or 'cudnn', got "
                 f"{self.attention_impl!r}"
+            )
+
+    def _check_prompt(self):
+        if not 0 <= self.state_tokens < self.max_token_len:
+            raise ValueError(
+                f"ModelConfig {self.name!r}: state_tokens must be in [0, max_token_len "
+                f"{self.max_token_len}), got {self.state_tokens}"
             )
 
     @property

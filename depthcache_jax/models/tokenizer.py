@@ -17,6 +17,7 @@ import re
 from collections.abc import Sequence
 from typing import Protocol
 
+import jax.numpy as jnp
 import numpy as np
 
 STATE_BINS = 256
@@ -103,6 +104,10 @@ drawer drawers handle top middle bottom left right front back inside
 _PUNCTUATION = [",", ";", ":", ".", "\n"]
 _SPECIALS = ["<pad>", "<bos>", "<eos>", "<unk>"]
 _PATTERN = re.compile(r"\n|\d+|[a-z]+|[^\sa-z\d]")
+#: `BuiltinTokenizer`'s id of the numeral ``"0"``: bin ``b`` is written as id ``NUMERAL_BASE + b``.
+NUMERAL_BASE = len(_SPECIALS) + len(_PUNCTUATION)
+#: Pieces after the state's numerals in the pi0.5 prompt (``; \n action :``).
+_STATE_SUFFIX = 4
 
 
 class BuiltinTokenizer:
@@ -129,7 +134,9 @@ class BuiltinTokenizer:
         return [self.ids.get(piece, self.unk_id) for piece in _PATTERN.findall(text.lower())]
 
     def encode(self, text, state=None, max_len=-1):
-        """See `Tokenizer.encode` (BOS + word ids of the pi0.5 prompt)."""
+        """See `Tokenizer.encode` (BOS + word ids of the pi0.5 prompt). A state is clipped to
+        [−1, 1] first, so every dim is one numeral (bins 0..255), as `write_state` writes it."""
+        state = None if state is None else np.clip(np.asarray(state, np.float32), -1.0, 1.0)
         prompt, newline = format_prompt(text, state)
         tokens = [self.bos_id, *self.words(prompt)] + (self.words("\n") if newline else [])
         return pad_tokens(tokens, self.max_len if max_len == -1 else max_len)
@@ -154,3 +161,49 @@ def encode_batch(
         length = tokenizer.max_len if max_len == -1 else max_len
     padded = [pad_tokens(tokens, length) for tokens, _ in encoded]
     return np.stack([t for t, _ in padded]), np.stack([m for _, m in padded])
+
+
+def prompt_template(
+    tokenizer: Tokenizer, text: str, state_dims: int, max_len: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(tokens [max_len], mask)`` of ``text``'s prompt, with a placeholder state of
+    ``state_dims`` zeros for `write_state` to overwrite (0: no state, pi05_libero's prompt).
+
+    Raises if the prompt does not fit ``max_len``: truncation would cut the state off silently.
+    """
+    state = np.zeros(state_dims, np.float32) if state_dims else None
+    tokens, _ = tokenizer.encode(text, state=state, max_len=None)
+    if state_dims and len(tokens) > max_len:
+        raise ValueError(
+            f"prompt {text!r} with {state_dims} state dims: {len(tokens)} tokens, the model "
+            f"has max_token_len {max_len}"
+        )
+    return tokenizer.encode(text, state=state, max_len=max_len)
+
+
+def state_bins(state):
+    """``[..., D]`` int32: pi0.5's bins of a normalised state, in JAX (`format_prompt`'s rule).
+
+    ``state`` is clipped to [−1, 1]; the bin is the number of the edges
+    ``linspace(−1, 1, 257)[:−1]`` at or below it, minus one (``np.digitize`` − 1).
+    """
+    edges = jnp.linspace(-1.0, 1.0, STATE_BINS + 1)[:-1]
+    x = jnp.clip(jnp.asarray(state, jnp.float32), -1.0, 1.0)
+    return (jnp.searchsorted(edges, x, side="right") - 1).astype(jnp.int32)
+
+
+def write_state(text_tokens, text_mask, state):
+    """pi0.5's discrete state input written into a `BuiltinTokenizer` prompt, in JAX.
+
+    ``(text_tokens [L], text_mask [L])`` must be ``BuiltinTokenizer.encode(text, state=s)`` of any
+    placeholder ``s`` of ``D`` dims (`make_task_bank` and `rollout.instruction_tokens` encode with
+    zeros): the D numerals before the prompt's last four pieces (``; \n action :``) are replaced
+    by those of ``state`` ``[D]`` (normalised). The result equals encoding with ``state`` itself,
+    so a closed loop or a training batch re-writes the state of every call without the host.
+    Pure and fixed-shape (``vmap`` it over a batch).
+    """
+    dims = jnp.shape(state)[-1]
+    start = jnp.sum(text_mask.astype(jnp.int32)) - _STATE_SUFFIX - dims
+    slots = start + jnp.arange(dims)
+    tokens = text_tokens.at[slots].set(NUMERAL_BASE + state_bins(state))
+    return tokens.astype(text_tokens.dtype), text_mask

@@ -124,7 +124,9 @@ def _add_capacity_flags(parser: argparse.ArgumentParser) -> None:
 def use_shipped(args, model_name: str) -> None:
     """Without ``--checkpoint``: serve the package's shipped checkpoint of the config, if any
     (`models.checkpoint.shipped_checkpoint`). Its policy was trained on the sim's raw actions
-    (its ``policy.json`` says so), so without ``--norm-stats`` it is served unnormalised."""
+    (its ``policy.json`` says so): without ``--norm-stats`` it is served with the checkpoint's
+    ``assets/`` norm stats (a state-conditioned policy's state bounds, identity actions) where it
+    has them, else unnormalised."""
     from depthcache_jax.models.checkpoint import shipped_checkpoint
 
     folder = shipped_checkpoint(model_name)
@@ -132,7 +134,8 @@ def use_shipped(args, model_name: str) -> None:
         return
     args.checkpoint = str(folder)
     info = json.loads((folder / "policy.json").read_text())
-    if args.norm_stats is None and info.get("action_normalization", "").startswith("identity"):
+    identity = info.get("action_normalization", "").startswith("identity")
+    if args.norm_stats is None and identity and not (folder / "assets").is_dir():
         args.norm_stats = "none"
     print(f"serving the shipped checkpoint {folder} (no --checkpoint given)", flush=True)
 

@@ -109,6 +109,11 @@ class PolicySpec:
                 f"PolicySpec {self.name!r}: DepthCache's action layout reads "
                 f"{self.action_layout.action_dim} dims, the robot gets {self.action_dim}"
             )
+        if self.tokenizer == "builtin" and self.state_in_prompt != bool(self.model.state_tokens):
+            raise ValueError(
+                f"PolicySpec {self.name!r}: state_in_prompt {self.state_in_prompt} but the model "
+                f"was trained with {self.model.state_tokens} state tokens in its prompt"
+            )
         if tuple(self.model.cameras) != tuple(c for _, c in self.layout.images):
             raise ValueError(
                 f"PolicySpec {self.name!r}: model cameras {self.model.cameras} != layout cameras "
@@ -145,7 +150,14 @@ def _presets() -> dict[str, PolicySpec]:
         "policy_small": PolicySpec(
             "policy_small", _served("policy_small"), LIBERO, 7, False, "builtin"
         ),
-        "policy_cpu": PolicySpec("policy_cpu", _served("policy_cpu"), LIBERO, 7, False, "builtin"),
+        "policy_cpu": PolicySpec(
+            "policy_cpu",
+            _served("policy_cpu"),
+            LIBERO,
+            7,
+            _served("policy_cpu").state_tokens > 0,
+            "builtin",
+        ),
         "tiny": PolicySpec("tiny", _served("tiny"), LIBERO, 7, False, "builtin"),
     }
 

@@ -39,13 +39,24 @@ from depthcache_jax.sim.controller import ACTION_DIM, POS_SCALE, YAW_SCALE  # no
 from depthcache_jax.sim.experts import expert, rollout_expert  # noqa: E402
 from depthcache_jax.sim.render import SensorModel, apply_sensor, camera_rays, render  # noqa: E402
 from depthcache_jax.sim.scene import CAMERAS, CUBE_COLORS, Scene, load_scene  # noqa: E402
-from depthcache_jax.sim.tasks import TASK_NAMES, EnvState, Observation, Task, make  # noqa: E402
+from depthcache_jax.sim.tasks import (  # noqa: E402
+    STATE_Q01,
+    STATE_Q99,
+    TASK_NAMES,
+    EnvState,
+    Observation,
+    Task,
+    make,
+    robot_state,
+)
 
 __all__ = [
     "ACTION_DIM",
     "CAMERAS",
     "CUBE_COLORS",
     "POS_SCALE",
+    "STATE_Q01",
+    "STATE_Q99",
     "TASK_NAMES",
     "YAW_SCALE",
     "EnvState",
@@ -58,6 +69,7 @@ __all__ = [
     "expert",
     "load_scene",
     "make",
+    "robot_state",
     "render",
     "rollout_expert",
 ]

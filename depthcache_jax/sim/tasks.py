@@ -41,6 +41,9 @@ from depthcache_jax.sim.scene import (
     CAMERAS,
     CUBE_COLORS,
     CUBE_HALF,
+    EE_HIGH,
+    EE_LOW,
+    FINGER_MAX,
     Scene,
     load_scene,
 )
@@ -112,6 +115,33 @@ class Observation:
     proprio: Float[Array, "5"]
     gripper: Float[Array, ""]
     carrying: Bool[Array, ""]
+
+
+#: Quantile bounds (openpi's ``q01`` / ``q99``) of `robot_state`'s dims: the controller's workspace
+#: box for the grasp point (`scene.EE_LOW` / `EE_HIGH`), a full turn for the rotation and the
+#: fingers' travel. Normalised with these, every reachable state lies in [−1, 1], and a policy's
+#: prompt state (`models.write_state`) has 256 bins of 2–4 mm over the box.
+STATE_Q01 = np.array([*EE_LOW, -np.pi, -np.pi, -np.pi, 0.0, -FINGER_MAX], np.float32)
+STATE_Q99 = np.array([*EE_HIGH, np.pi, np.pi, np.pi, FINGER_MAX, 0.0], np.float32)
+
+
+def proprio(data: mjx.Data) -> Float[Array, "5"]:
+    """``Observation.proprio`` without rendering: grasp point xyz (m), yaw (rad), aperture (m)."""
+    return jnp.concatenate([data.qpos[0:4], aperture(data)[None]]).astype(jnp.float32)
+
+
+def robot_state(proprio: Float[Array, "5"]) -> Float[Array, "8"]:
+    """``[8]`` the robot's state in openpi's LIBERO layout, from ``Observation.proprio``.
+
+    LIBERO's ``observation/state``: end-effector position (3), axis-angle orientation (3; a pure
+    yaw ``ψ`` is ``(0, 0, ψ)``), then the two finger joints (the half-apertures ``(a/2, −a/2)``).
+    The closed loop writes it into a state-conditioned policy's prompt, and a client of
+    ``serve --config policy_cpu`` sends the same 8 numbers.
+    """
+    proprio = jnp.asarray(proprio, jnp.float32)
+    half = 0.5 * proprio[4]
+    zero = jnp.zeros((), jnp.float32)
+    return jnp.stack([*proprio[:3], zero, zero, proprio[3], half, -half])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -305,13 +335,11 @@ def observe_state(
             depth = apply_sensor(depth, key, sensor)
         rgbs.append(rgb)
         depths.append(depth)
-    qpos = state.data.qpos
     ap = aperture(state.data)
-    proprio = jnp.concatenate([qpos[0:4], ap[None]]).astype(jnp.float32)
     return Observation(
         rgb=tuple(rgbs),
         depth=tuple(depths),
-        proprio=proprio,
+        proprio=proprio(state.data),
         gripper=ap.astype(jnp.float32),
         carrying=carrying(scene, state.data),
     )
