@@ -313,7 +313,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", type=int, default=4, help="seeds (environments) per task")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--model", default="policy_small", choices=("policy_cpu", "policy_small", "tiny")
+        "--model", default="policy_cpu", choices=("policy_cpu", "policy_small", "tiny")
     )
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--execute", type=int, default=None, help="default: policy.json, else 5")

@@ -5,9 +5,10 @@
 # perturb (`sweep_success`) in whatever time is left. Each driver rewrites its files as it goes and
 # runs under a timeout, so a slow compile costs points, never the whole run.
 #
-# The checkpoint: the shipped depthcache_jax/checkpoints/policy_small, or a run's .tar in the
+# The checkpoint: the shipped depthcache_jax/checkpoints/policy_cpu (MODEL=policy_cpu, the default;
+# MODEL=policy_small for the larger preset), or a run's .tar in the
 # git-ignored .ckpt/ (carry [".whl", ".ckpt"]), passed as the first argument:
-#   run(command="bash experiments/gpu_eval.sh .ckpt/policy_small.tar <commit>",
+#   run(command="bash experiments/gpu_eval.sh .ckpt/policy_cpu.tar <commit>",
 #       carry=[".whl", ".ckpt"], timeout_s=600)
 # Writes under $OUT: results/eval_success_<task>_<gpu>.{json,md} (4 tasks) and the summary table
 # results/eval_success_summary_<gpu>.{json,md} (Tables I / III shape),
@@ -18,7 +19,7 @@ OUT=${OUT:-/tmp/gpu_eval}
 source experiments/gpu_setup.sh gpu_eval
 mkdir -p "$OUT/results"
 
-CHECKPOINT=${1:-depthcache_jax/checkpoints/policy_small}
+CHECKPOINT=${1:-depthcache_jax/checkpoints/policy_cpu}
 export DEPTHCACHE_COMMIT="${2:-unknown}+wt"
 if [[ "$CHECKPOINT" == *.tar ]]; then
   mkdir -p /tmp/ckpt && tar -xf "$CHECKPOINT" -C /tmp/ckpt
@@ -30,14 +31,14 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>&1 | tee -a "$L
 ALL=identity,depthcache,depthcache_no_aux,depthcache_no_partition,depthcache_no_progressive
 ALL=$ALL,depthcache_no_protection,depthcache_no_reinit,fastv,tome_uniform,random,pool2x2
 say "eval_success: every compressor, every task"
-timeout 400 python3 experiments/eval_success.py --tasks all --seeds "${SEEDS:-128}" --match-rho \
+timeout 400 python3 experiments/eval_success.py --model "${MODEL:-policy_cpu}" --tasks all --seeds "${SEEDS:-128}" --match-rho \
   --compressors "$ALL" --checkpoint "$CHECKPOINT" --out "$OUT/results" 2>&1 \
   | grep -v 'Failed to import' | tee -a "$LOG"
 
 left=$((540 - (SECONDS - start)))
 if ((left > 90)); then
   say "sweep_success within $((left - 60)) s"
-  timeout "$left" python3 experiments/sweep_success.py --seeds "${SEEDS:-128}" \
+  timeout "$left" python3 experiments/sweep_success.py --model "${MODEL:-policy_cpu}" --seeds "${SEEDS:-128}" \
     --sweeps "${SWEEPS:-r_max,eta,reinit}" --budget-s $((left - 60)) \
     --checkpoint "$CHECKPOINT" --out "$OUT/results" 2>&1 \
     | grep -v 'Failed to import' | tee -a "$LOG"

@@ -216,7 +216,7 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
     parser.add_argument("--seeds", type=int, default=128)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--model", default="policy_small", choices=("policy_cpu", "policy_small", "tiny")
+        "--model", default="policy_cpu", choices=("policy_cpu", "policy_small", "tiny")
     )
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--execute", type=int, default=None)

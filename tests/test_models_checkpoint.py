@@ -123,12 +123,12 @@ def test_shipped_checkpoint_needs_params_and_its_run_record(tmp_path):
 
 def test_the_shipped_cpu_policy_loads_for_every_task_without_a_flag():
     """The committed `policy_cpu` checkpoint: found for every task, restored against its config's
-    tree (every key and shape checked), and what the main job runs when no --checkpoint is given."""
-    import argparse
+    tree (every key and shape checked), and what the main job runs with no --model or
+    --checkpoint."""
     import json
 
     from depthcache_jax import sim
-    from depthcache_jax.cli import _policy
+    from depthcache_jax.cli import _policy, build_parser
     from depthcache_jax.models.checkpoint import SHIPPED_DIR, shipped_checkpoint
 
     folder = shipped_checkpoint("policy_cpu")
@@ -139,10 +139,8 @@ def test_the_shipped_cpu_policy_loads_for_every_task_without_a_flag():
     params = models.load_openpi_params(folder, config)
     assert models.count_params(params) == 349_568
     for task in sim.TASK_NAMES:
-        args = argparse.Namespace(
-            model="policy_cpu", task=task, checkpoint=None, random_weights=False, execute=None,
-            seed=0,
-        )  # fmt: skip
+        args = build_parser().parse_args(["--task", task])  # the main job's defaults
+        assert args.model == "policy_cpu" and args.checkpoint is None and args.execute is None
         model, loaded, note = _policy(args)
         assert model == config and note == f"trained checkpoint {folder}"
         assert args.execute == info["execute"]  # the receding horizon it was trained with

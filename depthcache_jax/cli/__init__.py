@@ -1,7 +1,8 @@
 """The main job: ``python -m depthcache_jax`` (or the ``depthcache-jax`` console script).
 
-By default it runs the closed loop on CPU: a few episodes of the MJX tabletop task with the small
-pi0.5-style policy, once per compressor (default: ``identity``, i.e. uncompressed,
+By default it runs the closed loop on CPU: a few episodes of the MJX tabletop task with the
+pi0.5-style policy trained on this CPU (``policy_cpu``, from its shipped checkpoint), once per
+compressor (default: ``identity``, i.e. uncompressed,
 ``depthcache`` and ``tome_uniform``), through the bucketed deployment loop (`depthcache_jax.deploy`: the model really
 runs on the compacted tokens). It shows a progress bar, prints a table (tokens per call, retention
 ρ, latency per call, model and compressor time, success, compiles, padding waste) and writes under

@@ -57,9 +57,9 @@ def _add_policy_flags(loop) -> None:
     )
     loop.add_argument(
         "--model",
-        default="policy_small",
+        default="policy_cpu",
         choices=("policy_cpu", "policy_small", "tiny"),
-        help="policy config",
+        help="policy config (default: the policy trained on this CPU, from its shipped checkpoint)",
     )
     loop.add_argument(
         "--checkpoint",
