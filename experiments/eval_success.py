@@ -67,7 +67,12 @@ import functools  # noqa: E402
 from common import device_tag, run_record, write_results  # noqa: E402
 
 from depthcache_jax import compressors, latency, rollout, sharding, sim  # noqa: E402
-from depthcache_jax.cli import parse_overrides, resolve_loop, shared_checkpoint  # noqa: E402
+from depthcache_jax.cli import (  # noqa: E402
+    fit_compressor,
+    parse_overrides,
+    resolve_loop,
+    shared_checkpoint,
+)
 
 
 @functools.cache
@@ -415,7 +420,10 @@ def main(argv=None) -> dict:
         return written
 
     for name in names:
-        compressor = compressors.get(name)
+        # FastV's default layer 2 does not exist in a 2-layer model: clipped unless --set gives it.
+        compressor, fitted = fit_compressor(compressors.get(name), model, overrides)
+        if fitted:
+            print(fitted, flush=True)
         fields = {f.name for f in dataclasses.fields(compressor.config)}
         chosen = {k: v for k, v in overrides.items() if k in fields}
         matched = args.match_rho and "retention" in fields and "retention" not in chosen

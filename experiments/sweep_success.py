@@ -50,7 +50,7 @@ import eval_success  # noqa: E402
 from common import device_tag, run_record, write_results  # noqa: E402
 
 from depthcache_jax import compressors, rollout, sim  # noqa: E402
-from depthcache_jax.cli import resolve_loop, shared_checkpoint  # noqa: E402
+from depthcache_jax.cli import fit_compressor, resolve_loop, shared_checkpoint  # noqa: E402
 
 SWEEPS = ("curve", "r_max", "eta", "reinit")
 REINIT_CHANGES = ("absolute", "increase", "unoccluded")
@@ -112,7 +112,10 @@ def loop_config(base, model, point: Point, execute: int):
     unknown = sorted(k for k, _ in point.settings if k not in fields)
     if unknown:
         raise ValueError(f"{point.label}: {unknown} are not fields of {point.compressor}'s config")
-    compressor = compressor.replace(**dict(point.settings))
+    settings = dict(point.settings)
+    # FastV's default layer 2 does not exist in a 2-layer model (policy_cpu): clipped, as the
+    # main job does, unless the point sets it.
+    compressor, _ = fit_compressor(compressor.replace(**settings), model, settings)
     return rollout.make_loop_config(base.task, model, compressor, execute=execute)
 
 

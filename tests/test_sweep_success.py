@@ -88,3 +88,24 @@ def test_budget_stops_new_points_and_says_so(sweep, tmp_path):
     )  # fmt: skip
     assert not calls and len(result["not_run"]) == 3
     assert "Not run" in (tmp_path / "sweep_success_cpu.md").read_text()
+
+
+def test_fastv_points_fit_a_two_layer_model(sweep):
+    """FastV's default layer K = 2 does not exist in a 2-layer policy (``policy_cpu``): the point is
+    clipped to K = depth − 1 as the main job does, and a point that sets K keeps it (and a K the
+    model lacks is refused by `LoopConfig`, naming the field)."""
+    import types
+
+    from depthcache_jax import models
+
+    model = models.get_config("policy_cpu")
+    assert model.depth == 2
+    base = types.SimpleNamespace(task="pick_place")
+    curve = sweep.Point("curve", "fastv", (("retention", 0.5),))
+    cfg = sweep.loop_config(base, model, curve, execute=5)
+    assert (cfg.compressor.config.prune_layer, cfg.compressor.config.retention) == (1, 0.5)
+    asked = sweep.Point("curve", "fastv", (("prune_layer", 1), ("retention", 0.4)))
+    assert sweep.loop_config(base, model, asked, execute=5).compressor.config.prune_layer == 1
+    wrong = sweep.Point("curve", "fastv", (("prune_layer", 2),))
+    with pytest.raises(ValueError, match="prune_layer"):
+        sweep.loop_config(base, model, wrong, execute=5)
