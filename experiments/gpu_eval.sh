@@ -30,17 +30,21 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>&1 | tee -a "$L
 
 ALL=identity,depthcache,depthcache_no_aux,depthcache_no_partition,depthcache_no_progressive
 ALL=$ALL,depthcache_no_protection,depthcache_no_reinit,fastv,tome_uniform,random,pool2x2
-say "eval_success: every compressor, every task"
-timeout 400 python3 experiments/eval_success.py --model "${MODEL:-policy_cpu}" --tasks all --seeds "${SEEDS:-128}" --match-rho \
-  --compressors "$ALL" --checkpoint "$CHECKPOINT" --out "$OUT/results" 2>&1 \
-  | grep -v 'Failed to import' | tee -a "$LOG"
+if [[ "${TABLE:-1}" == 1 ]]; then  # TABLE=0: the sweeps alone
+  say "eval_success: every compressor, every task"
+  timeout 400 python3 experiments/eval_success.py --model "${MODEL:-policy_cpu}" --tasks all \
+    --seeds "${SEEDS:-128}" --match-rho --compressors "$ALL" --checkpoint "$CHECKPOINT" \
+    --out "$OUT/results" 2>&1 | grep -v 'Failed to import' | tee -a "$LOG"
+fi
 
 left=$((540 - (SECONDS - start)))
 if ((left > 90)); then
   say "sweep_success within $((left - 60)) s"
-  timeout "$left" python3 experiments/sweep_success.py --model "${MODEL:-policy_cpu}" --seeds "${SEEDS:-128}" \
-    --sweeps "${SWEEPS:-r_max,eta,reinit}" --budget-s $((left - 60)) \
-    --checkpoint "$CHECKPOINT" --out "$OUT/results" 2>&1 \
+  # SWEEP_ARGS: more sweep_success flags, e.g. "--rhos=0.8,0.6 --r-max=" (no r_max points)
+  # shellcheck disable=SC2086
+  timeout "$left" python3 experiments/sweep_success.py --model "${MODEL:-policy_cpu}" \
+    --seeds "${SEEDS:-128}" --sweeps "${SWEEPS:-r_max,eta,reinit}" --budget-s $((left - 60)) \
+    --checkpoint "$CHECKPOINT" --out "$OUT/results" ${SWEEP_ARGS:-} 2>&1 \
     | grep -v 'Failed to import' | tee -a "$LOG"
 fi
 tar -cf "$OUT/results.tar" -C "$OUT" results && rm -rf "$OUT/results"
