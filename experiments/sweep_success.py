@@ -225,6 +225,9 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
     parser.add_argument("--execute", type=int, default=None)
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--sim-resolution", type=int, default=None)
+    parser.add_argument(
+        "--chunk", type=int, default=None, help="environments per vmap (default: all at once)"
+    )
     parser.add_argument("--budget-s", type=float, default=float("inf"))
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
@@ -261,7 +264,7 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
             result["not_run"].append(point.label)
             continue
         cfg = loop_config(base, model, point, args.execute)
-        together = evaluate_tasks(cfg, params, sims, args.seeds, args.seed)
+        together = evaluate_tasks(cfg, params, sims, args.seeds, args.seed, chunk=args.chunk)
         for task in tasks:
             r = together[task]
             rows = result["tasks"].setdefault(task, [])

@@ -40,8 +40,9 @@ def test_plan_lists_each_point_once_in_order(sweep):
 def test_every_point_evaluates_its_own_config(sweep, tmp_path):
     seen = []
 
-    def fake_evaluate(cfg, params, tasks, seeds, seed):
+    def fake_evaluate(cfg, params, tasks, seeds, seed, chunk=None):
         seen.append(cfg.compressor)
+        assert chunk == 3
         assert [t.name for t in tasks] == ["pick_place", "perturb"]
         assert {t.max_steps for t in tasks} == {10}
         rho = getattr(cfg.compressor.config, "retention", 0.6)
@@ -57,7 +58,7 @@ def test_every_point_evaluates_its_own_config(sweep, tmp_path):
     argv = [
         "--model", "tiny", "--tasks", "pick_place,perturb", "--seeds", "2", "--max-steps", "10",
         "--sweeps", "curve,eta,reinit", "--rhos", "0.5", "--r-max", "0.9", "--etas", "1.0",
-        "--curve-compressors", "tome_uniform", "--out", str(tmp_path),
+        "--curve-compressors", "tome_uniform", "--chunk", "3", "--out", str(tmp_path),
     ]  # fmt: skip
     result = sweep.main(argv, evaluate_tasks=fake_evaluate)
     names = [c.name for c in seen]
@@ -84,7 +85,7 @@ def test_budget_stops_new_points_and_says_so(sweep, tmp_path):
     result = sweep.main(
         ["--model", "tiny", "--tasks", "pick_place", "--max-steps", "10", "--sweeps", "reinit",
          "--budget-s", "0", "--out", str(tmp_path)],
-        evaluate_tasks=lambda *a: calls.append(a),
+        evaluate_tasks=lambda *a, **k: calls.append(a),
     )  # fmt: skip
     assert not calls and len(result["not_run"]) == 3
     assert "Not run" in (tmp_path / "sweep_success_cpu.md").read_text()
