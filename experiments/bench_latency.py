@@ -13,7 +13,7 @@ weights), batch 1, horizon 10 (pi05_libero), 5 of 10 actions executed per call. 
 - ``lean``: the identity compressor on the fast runtime (`models.fast`, weights laid out once by
   `prepare_params`): two cameras, only the prompt's valid text tokens;
 - every compressor (``depthcache``, ``fastv``, ``tome_uniform``, ``random``, ``pool2x2``) on the
-  fast runtime at its own default retention ρ.
+  fast runtime at its own default retention ρ (the baselines at ``--retention`` when given).
 
 With random weights the model's actions are noise, the arm jitters and DepthCache's eq. (4)
 re-initializes every few calls (it treats the motion as the target moving), so by default the
@@ -33,11 +33,16 @@ Run (GPU machine)::
 
     JAX_PLATFORMS=cuda python experiments/bench_latency.py --calls 24 --budget-s 240
 
+The trained CPU policy (``--model policy_cpu``: the shipped checkpoint in fp32 at its 64² renders,
+its own actions executed, no ``openpi`` row: that layout needs a third camera)::
+
+    python experiments/bench_latency.py --model policy_cpu --calls 48
+
 CPU smoke run (tiny model, 32² renders)::
 
     python experiments/bench_latency.py --small
 
-Writes ``bench_latency_<device>[_small].{json,md}`` under ``--out`` (command, commit, device, date),
+Writes ``bench_latency_<device>[_policy_cpu|_small].{json,md}`` under ``--out`` (command, commit, device, date),
 rewritten after every row.
 """
 
@@ -65,6 +70,7 @@ sys.path.insert(0, str(ROOT))
 from common import device_tag, provenance  # noqa: E402
 
 from depthcache_jax import compressors, deploy, models, rollout, sim  # noqa: E402
+from depthcache_jax.cli import fit_compressor, resolve_loop  # noqa: E402
 from depthcache_jax.compact import make_buckets, select_bucket  # noqa: E402
 
 COMPRESSORS = ("depthcache", "fastv", "tome_uniform", "random", "pool2x2")
@@ -206,6 +212,11 @@ def summarize(rows: list[dict], num_tokens: int) -> dict:
             ideal = intercept + slope * row["retention"] * num_tokens
             row[f"amdahl_vs_{name}"] = base.get(name, float("nan")) / ideal
             row[f"achieved_vs_{name}"] = row[f"speedup_vs_{name}"] / row[f"amdahl_vs_{name}"]
+        # The whole call when only the model shrinks: the rest (render, encoder, MJX) stays.
+        lean = next((r for r in rows if r["row"] == "lean"), None)
+        rest = lean["call_ms"] - lean["model_ms"] if lean else float("nan")
+        ideal = intercept + slope * row["retention"] * num_tokens
+        row["call_amdahl_vs_lean"] = base_call.get("lean", float("nan")) / (rest + ideal)
     return {
         "fit_intercept_ms": intercept,
         "fit_ms_per_token": slope,
@@ -213,34 +224,64 @@ def summarize(rows: list[dict], num_tokens: int) -> dict:
     }
 
 
+def table_columns(with_openpi: bool) -> list[tuple[str, object]]:
+    """``(header, row -> cell)`` of the results table; the openpi columns only with its row."""
+    ms = lambda key: lambda r: f"{r[key]:.2f}"  # noqa: E731
+    times = lambda key: lambda r: f"{r[key]:.2f}×"  # noqa: E731
+    share = lambda key: lambda r: f"{r[key]:.0%}"  # noqa: E731
+    columns = [
+        ("row", lambda r: r["row"]),
+        ("runtime", lambda r: r["runtime"]),
+        ("tokens/call", lambda r: f"{r['tokens_mean']:.0f}"),
+        ("image slots", lambda r: f"{r['slots_mean']:.0f}"),
+        ("ρ", lambda r: f"{r['retention']:.2f}"),
+        ("buckets", lambda r: str(r["buckets"])),
+        ("observe", ms("observe_ms")),
+        ("compressor", ms("compress_ms")),
+        ("read", ms("read_ms")),
+        ("model", ms("model_ms")),
+        ("policy", ms("policy_ms")),
+        ("call", ms("call_ms")),
+        ("vs lean", times("speedup_vs_lean")),
+        ("Amdahl vs lean", times("amdahl_vs_lean")),
+        ("achieved", share("achieved_vs_lean")),
+        ("call vs lean", times("call_speedup_vs_lean")),
+        ("call bound", times("call_amdahl_vs_lean")),
+    ]
+    if with_openpi:
+        columns[13:13] = [
+            ("vs openpi", times("speedup_vs_openpi")),
+            ("Amdahl vs openpi", times("amdahl_vs_openpi")),
+            ("achieved", share("achieved_vs_openpi")),
+        ]
+    return columns
+
+
 def markdown(info: dict) -> str:
     rows, fit = info["rows"], info["fit"]
     lines = [
         f"# End to end, side by side: {info['model']}, {info['task']}, batch 1, driver {info['driver']}",
         "",
+        f"- weights: {info.get('weights', 'random')}, {info.get('dtype', 'bfloat16')}, "
+        f"{'×'.join(map(str, info.get('resolution', (224, 224))))} renders",
+        "",
         *(f"- {k}: `{v}`" for k, v in info["provenance"].items()),
         f"- {info['calls']} model calls per row; medians over the calls that compiled nothing (ms)",
-        "- policy = compressor + host read + model; call = the whole control step (render + SigLIP, "
-        "compressor, read, model, MJX); speedup = baseline policy / row policy",
+        "- observe = render both cameras + the image encoder; policy = compressor + host read + "
+        "model; call = the whole control step (render + encoder, "
+        "compressor, read, model, MJX); speedup = baseline policy / row policy; call bound = lean "
+        "call / (lean call − lean model + a + b·ρN): the whole call if only the model shrank",
         f"- Amdahl bound: baseline policy / (a + b·ρN), the fast model call fitted over this run's "
         f"buckets: a = {fit['fit_intercept_ms']:.2f} ms, b = {fit['fit_ms_per_token'] * 1e3:.2f} µs "
         f"per image token ({', '.join(f'{k}: {v:.2f}' for k, v in fit['model_ms_per_bucket'].items())})",
         "",
-        "| row | runtime | tokens/call | image slots | ρ | buckets | compressor | read | model | policy "
-        "| call | vs lean | vs openpi | Amdahl vs lean | achieved | Amdahl vs openpi | achieved "
-        "| call vs lean |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
-        lines.append(
-            f"| {r['row']} | {r['runtime']} | {r['tokens_mean']:.0f} | {r['slots_mean']:.0f} | "
-            f"{r['retention']:.2f} | "
-            f"{r['buckets']} | {r['compress_ms']:.2f} | {r['read_ms']:.2f} | {r['model_ms']:.2f} | "
-            f"{r['policy_ms']:.2f} | {r['call_ms']:.2f} | {r['speedup_vs_lean']:.2f}× | "
-            f"{r['speedup_vs_openpi']:.2f}× | {r['amdahl_vs_lean']:.2f}× | "
-            f"{r['achieved_vs_lean']:.0%} | {r['amdahl_vs_openpi']:.2f}× | "
-            f"{r['achieved_vs_openpi']:.0%} | {r['call_speedup_vs_lean']:.2f}× |"
-        )
+    columns = table_columns(any(r["row"] == "openpi" for r in rows))
+    lines += [
+        "| " + " | ".join(name for name, _ in columns) + " |",
+        "|" + "---|" * len(columns),
+        *("| " + " | ".join(cell(r) for _, cell in columns) + " |" for r in rows),
+    ]
     lines.append("")
     lines.append(
         "Row costs: "
@@ -260,32 +301,70 @@ def markdown(info: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+MODELS = ("pi05_libero", "policy_cpu", "tiny")
+SUFFIX = {"pi05_libero": "", "policy_cpu": "_policy_cpu", "tiny": "_small"}
+
+
+def load_policy(name: str, task: str, seed: int):
+    """``(model config, params, weights note, render (H, W))`` for ``--model``.
+
+    ``pi05_libero``: pi0.5-sized random weights in bf16 at 224² (latency does not depend on the
+    weights); ``tiny``: the tiny config in bf16 at 32² (CPU smoke); ``policy_cpu``: the shipped
+    trained checkpoint (`cli.resolve_loop`, as the main job loads it) in its fp32 at the
+    resolution it was trained on, so the model can drive the loop itself.
+    """
+    if name == "policy_cpu":
+        args = argparse.Namespace(
+            model=name, checkpoint=None, task=task, compressors="identity", execute=None,
+            sim_resolution=None, max_steps=None, seed=seed,
+        )  # fmt: skip
+        model, params, weights, _, base = resolve_loop(args)
+        return model, params, weights, base.task.resolution
+    model = models.get_config(name).replace(dtype="bfloat16")
+    params = jax.block_until_ready(models.random_params(model, jax.random.key(seed)))
+    size = 32 if name == "tiny" else model.vision.image_size
+    resolution = (size, size)
+    return model, params, f"random {model.dtype} weights", resolution
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--compressors", default=",".join(COMPRESSORS))
     parser.add_argument("--task", default="pick_place")
     parser.add_argument("--calls", type=int, default=24, help="model calls per row")
-    parser.add_argument("--driver", choices=("expert", "model"), default="expert")
+    parser.add_argument(
+        "--driver",
+        choices=("expert", "model"),
+        default=None,
+        help="whose actions are executed (default: the model's when its weights are trained)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--budget-s", type=float, default=1e9, help="start no row after this")
-    parser.add_argument("--small", action="store_true", help="tiny model, 32² renders (CPU)")
+    parser.add_argument("--model", choices=MODELS, default="pi05_libero")
+    parser.add_argument(
+        "--retention",
+        type=float,
+        default=None,
+        help="the baselines' kept share (e.g. DepthCache's measured ρ; default: their own)",
+    )
+    parser.add_argument("--small", action="store_true", help="= --model tiny (CPU smoke)")
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
     started = time.perf_counter()
 
-    model = models.get_config("tiny") if args.small else models.get_config("pi05_libero")
-    model = model.replace(dtype="bfloat16")
-    if args.small:
+    args.model = "tiny" if args.small else args.model
+    if args.model == "tiny":
         args.calls = min(args.calls, 6)
-    params = jax.block_until_ready(models.random_params(model, jax.random.key(args.seed)))
-    task = sim.make(args.task, resolution=32 if args.small else model.vision.image_size)
+    model, params, weights, resolution = load_policy(args.model, args.task, args.seed)
+    args.driver = args.driver or ("model" if weights.startswith("trained") else "expert")
+    task = sim.make(args.task, resolution=resolution)
     # Lean layout: the two real cameras and only the prompt's valid tokens.
     probe = rollout.make_loop_config(task, model.replace(cameras=model.cameras[:2]), "identity")
     valid = int(np.asarray(rollout.instruction_tokens(probe)[1]).sum())
     lean = model.replace(cameras=model.cameras[:2], max_token_len=valid, runtime="fast")
     runtime_params = jax.block_until_ready(models.prepare_params(lean, params))
     openpi2 = lean.replace(
-        max_token_len=model.max_token_len if not args.small else 48, runtime="reference"
+        max_token_len=model.max_token_len if args.model != "tiny" else 48, runtime="reference"
     )
     openpi3 = model.replace(max_token_len=openpi2.max_token_len, runtime="reference")
     driver_fn = None
@@ -297,8 +376,9 @@ def main(argv=None):
 
     def fast_row(name):
         compressor = compressors.get(name)
-        if name == "fastv" and lean.depth <= compressor.config.prune_layer:  # the tiny model
-            compressor = compressors.get(name, prune_layer=lean.depth - 1)
+        if args.retention is not None and hasattr(compressor.config, "retention"):
+            compressor = compressor.replace(retention=args.retention)  # the baselines at ρ
+        compressor, _ = fit_compressor(compressor, lean, {})  # FastV's K < depth
         cfg = rollout.make_loop_config(task, lean, compressor, num_calls=args.calls)
         text = rollout.instruction_tokens(cfg)
         act = lambda loop, reduced, bucket: deploy.act_compact(
@@ -316,7 +396,8 @@ def main(argv=None):
         return Row("openpi", cfg, params, text, act, bucketed=False, slots=slots)
 
     names = [name for name in args.compressors.split(",") if name]
-    plan = [("lean", lambda: fast_row("identity")), ("openpi", openpi_row)]
+    plan = [("lean", lambda: fast_row("identity"))]
+    plan += [("openpi", openpi_row)] if len(model.cameras) >= 3 else []  # openpi's 3-camera layout
     plan += [(name, functools.partial(fast_row, name)) for name in names]
     num_tokens = probe.num_tokens
     buckets = make_buckets(num_tokens)
@@ -324,11 +405,13 @@ def main(argv=None):
     slug = device_tag(device)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = out / f"bench_latency_{slug}{'_small' if args.small else ''}"
+    stem = out / f"bench_latency_{slug}{SUFFIX[args.model]}"
     info = {
-        "provenance": provenance(), "model": model.name, "task": args.task, "driver": args.driver,
+        "provenance": provenance(), "model": model.name, "weights": weights, "dtype": model.dtype,
+        "resolution": resolution, "retention": args.retention, "task": args.task,
+        "driver": args.driver,
         "calls": args.calls, "lean_text_tokens": valid, "buckets": list(buckets), "rows": [],
-        "fit": {}, "not_run": [],
+        "fit": summarize([], num_tokens), "not_run": [],
         "setup_s": time.perf_counter() - started,
     }  # fmt: skip
     for label, make in plan:
@@ -344,9 +427,15 @@ def main(argv=None):
         info["fit"] = summarize(info["rows"], num_tokens)
         brief = {k: v for k, v in result.items() if not k.startswith("per_call")}
         print(json.dumps(brief), flush=True)
-        stem.with_suffix(".json").write_text(json.dumps(info, indent=2))
-        stem.with_suffix(".md").write_text(markdown(info))
+        write(stem, info)
+    write(stem, info)
     print(markdown(info))
+    return info
+
+
+def write(stem: pathlib.Path, info: dict) -> None:
+    stem.with_suffix(".json").write_text(json.dumps(info, indent=2))
+    stem.with_suffix(".md").write_text(markdown(info))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """pi0.5's model call split into its parts, against the card's limit, fast vs reference runtime.
 
 Random pi0.5-sized weights drawn on the device in bf16 (`models.random_params`: every layer live,
-the adaptive norms included), batch 1. For each layout and horizon it times, on the fast runtime
+the adaptive norms included; ``--model policy_cpu``: the CPU preset in the fp32 it trains and runs
+in, without openpi's 3-camera layout), batch 1. For each layout and horizon it times, on the fast runtime
 (`models.fast`, the default of `encode_images` / `sample_actions`, weights laid out once by
 `prepare_params`) and on the reference runtime (the linen modules with openpi's scans):
 
@@ -28,9 +29,10 @@ results are rewritten after every row, so a run cut short keeps what it measured
 Usage::
 
     JAX_PLATFORMS=cuda python experiments/bench_model.py --budget-s 200   # GPU, pi05
+    python experiments/bench_model.py --model policy_cpu --budget-s 300  # CPU, the trained preset
     python experiments/bench_model.py --small                            # CPU smoke, tiny config
 
-Writes ``bench_model[_small]_<device>.{json,md}`` under ``--out`` (default experiments/results/)
+Writes ``bench_model[_policy_cpu|_small]_<device>.{json,md}`` under ``--out`` (default experiments/results/)
 with the command, commit, device and date.
 """
 
@@ -162,6 +164,11 @@ def measure(fn, iters: int, warmup: int = 2) -> dict:
 
 # ---- inputs -----------------------------------------------------------------------------------
 
+#: ``--model``: the config and the dtype it is timed in (policy_cpu in the fp32 it trains and
+#: runs in on the CPU; random weights: latency does not depend on their values).
+MODELS = {"pi05_libero": "bfloat16", "policy_cpu": "float32", "tiny": "bfloat16"}
+STEMS = {"pi05_libero": "", "policy_cpu": "policy_cpu_", "tiny": "small_"}
+
 LAYOUTS = {
     "fixed968": dict(cameras=3, masked=1, tokens=768, text=200),
     "lean532": dict(cameras=2, masked=0, tokens=512, text=TEXT_VALID),
@@ -241,7 +248,7 @@ class Bench:
         slug = device_tag(device)
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        self.stem = out / (("bench_model_small_" if args.small else "bench_model_") + slug)
+        self.stem = out / f"bench_model_{STEMS[args.model]}{slug}"
         self.meta = dict(
             provenance(), config=config.name, dtype=config.dtype, num_steps=config.num_steps
         )
@@ -414,7 +421,7 @@ def run(bench, config, params, runtime_params):
         ("split fixed968 H10 reference", lambda: bench_split(bench, config, params, runtime_params, "fixed968", h10, "reference", ("encode", "prefix", "step"))),
         ("split H50 fast (all layouts)", lambda: [
             bench_split(bench, config, params, runtime_params, name, h50, "fast", ("step",))
-            for name in LAYOUTS
+            for name, layout in LAYOUTS.items() if layout["cameras"] <= len(config.cameras)
         ]),
         ("e2e lean532 H50 fast+reference, outputs compared", lambda: compare(
             bench, "lean532", h50,
@@ -436,7 +443,11 @@ def run(bench, config, params, runtime_params):
         ]),
         ("split H50 reference lean532", lambda: bench_split(bench, config, params, runtime_params, "lean532", h50, "reference", ("step",))),
     ]  # fmt: skip
+    cameras = len(config.cameras)
     for number, (name, phase) in enumerate(phases):
+        if "fixed968" in name and cameras < LAYOUTS["fixed968"]["cameras"]:
+            bench.skipped.append(f"{name}: openpi's layout needs 3 cameras, {config.name} has 2")
+            continue
         if bench.over_budget() or (bench.args.phases and number >= bench.args.phases):
             bench.skipped.append(name)
             print(f"[budget] skipped: {name}", flush=True)
@@ -505,7 +516,8 @@ def markdown(data: dict) -> str:
     lines += summary(data)
     if data["compare"]:
         lines += [
-            "## Fast vs reference outputs (same inputs, pi0.5-sized random bf16 weights)",
+            f"## Fast vs reference outputs (same inputs, random {meta['config']} weights in "
+            f"{meta['dtype']})",
             "",
             "| layout | H | actions rel. error | max abs | max |actions| | attention rel. error | finite |",
             "|---|---|---|---|---|---|---|",
@@ -598,20 +610,22 @@ def targets(data: dict) -> list[str]:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--small", action="store_true", help="tiny config (CPU smoke test)")
+    parser.add_argument("--model", choices=MODELS, default="pi05_libero")
+    parser.add_argument("--small", action="store_true", help="= --model tiny (CPU smoke test)")
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--budget-s", type=float, default=200.0, help="start no phase after this")
     parser.add_argument("--phases", type=int, default=0, help="run only the first N phases")
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
     args = parser.parse_args(argv)
 
-    config = models.get_config("tiny") if args.small else models.get_config("pi05_libero")
-    config = config.replace(dtype="bfloat16")
-    if args.small:
+    args.model = "tiny" if args.small else args.model
+    config = models.get_config(args.model).replace(dtype=MODELS[args.model])
+    if args.model == "tiny":
         args.iters = min(args.iters, 3)
     bench = Bench(args, config)
     start = time.perf_counter()
-    params = jax.block_until_ready(models.random_params(config, jax.random.key(0), "bfloat16"))
+    params = models.random_params(config, jax.random.key(0), config.dtype)
+    params = jax.block_until_ready(params)
     bench.setup["random_params_s"] = time.perf_counter() - start
     start = time.perf_counter()
     runtime_params = jax.block_until_ready(models.prepare_params(config, params))
