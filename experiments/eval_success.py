@@ -20,7 +20,9 @@ run in one compile per compressor and task (`evaluate_latencies`), and each row 
 adds the completion time in simulated seconds (median, p90) and, for ``perturb``, the recovery
 time from the push to the grasp. This is the latency sweep and the extended-scenario table of
 issue 28 (``--tasks sort,perturb --match-rho``: the baselines at DepthCache's ρ of the first
-latency).
+latency). ``--latency-from cpu=A.json,h100=B.json`` instead gives each compressor its own measured
+policy time in each `bench_latency` report (rows ``name@cpu (X ms)``); latencies that wait the
+same number of control steps share one rollout (`distinct_delays`).
 
 ``--devices N`` (default: every device JAX sees) splits the environments over a 1-D mesh of N
 devices (`depthcache_jax.sharding`: ``shard_map`` of ``vmap(rollout)`` per device). A device runs
@@ -241,6 +243,40 @@ def evaluate_tasks(
     return out
 
 
+def latency_plan(names, latency_ms, reports) -> dict[str, list[tuple[str, float]]]:
+    """Per compressor, ``(row name, ms)`` of each latency it runs at: every ``latency_ms`` (rows
+    ``name@X ms``), or with ``reports`` (``{tag: bench_latency report or its path}``) each
+    compressor's own measured policy time in each report (`latency.bench_latency_ms`; rows
+    ``name@tag (X ms)``).
+
+    Raises:
+      ValueError: a compressor that a report did not measure (naming both).
+    """
+    if not reports:
+        return {name: [(f"{name}@{ms:g} ms", float(ms)) for ms in latency_ms] for name in names}
+    measured = {tag: latency.bench_latency_ms(report) for tag, report in reports.items()}
+    plan = {}
+    for name in names:
+        missing = [tag for tag, times in measured.items() if name not in times]
+        if missing:
+            known = sorted(measured[missing[0]])
+            raise ValueError(f"--latency-from {missing}: no {name!r} row (measured: {known})")
+        plan[name] = [(f"{name}@{tag} ({t[name]:.1f} ms)", t[name]) for tag, t in measured.items()]
+    return plan
+
+
+def distinct_delays(latency_ms, control_dt: float) -> dict[float, float]:
+    """``{ms: the first ms of latency_ms with its delay}``: latencies that wait the same
+    ⌈ms / control ms⌉ control steps give the same rollout (the loop sees only the steps), so each
+    delay is run once (`latency.delay_steps`)."""
+    first: dict[int, float] = {}
+    out = {}
+    for ms in latency_ms:
+        steps = int(latency.delay_steps(latency.fixed_ms(ms), 0, control_dt))
+        out[float(ms)] = first.setdefault(steps, float(ms))
+    return out
+
+
 def summarize(cfg, records, timing, mesh, calls_per_episode: int, rows: int | None = None) -> dict:
     """Success, tokens, re-inits and chunk change over episode 0 of each environment's records
     (``[S, num_calls]``), with the run's timing (``rows``: environments the timed call ran)."""
@@ -299,6 +335,7 @@ def sim_time(records, control_dt: float) -> dict:
         **quantiles(completion, "completion_s"),
         **quantiles(recovery, "recovery_s"),
         "completion_s_all": [None if not np.isfinite(c) else float(c) for c in completion],
+        "recovery_s_all": [None if not np.isfinite(c) else float(c) for c in recovery],
         "delay_steps_mean": float(np.mean([e["mean_delay"][0] for e in firsts])),
     }
 
@@ -358,6 +395,13 @@ def main(argv=None) -> dict:
         help="with --latency-mode sync/async: comma-separated ms per model call, all run in one "
         "compile per compressor and task (rows name@X ms)",
     )
+    parser.add_argument(
+        "--latency-from",
+        default=None,
+        metavar="TAG=REPORT,...",
+        help="with --latency-mode sync/async, instead of --latency-ms: each compressor waits its "
+        "own policy time from each bench_latency JSON (rows name@TAG), e.g. cpu=a.json,h100=b.json",
+    )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
     try:
@@ -366,6 +410,9 @@ def main(argv=None) -> dict:
         parser.error(f"--latency-ms {args.latency_ms!r}: comma-separated numbers of ms")
     if not args.latency_ms or min(args.latency_ms) < 0:
         parser.error(f"--latency-ms {args.latency_ms}: need one or more values >= 0")
+    reports = dict(item.split("=", 1) for item in (args.latency_from or "").split(",") if item)
+    if args.latency_from is not None and (not reports or args.latency_mode == "off"):
+        parser.error(f"--latency-from {args.latency_from!r}: TAG=REPORT,... with --latency-mode")
 
     try:
         mesh = sharding.make_mesh(args.devices, flag="--devices")
@@ -392,6 +439,10 @@ def main(argv=None) -> dict:
     if args.match_rho:
         names = ["depthcache", *(n for n in names if n != "depthcache")]
     results = {t.name: {} for t in tasks}
+    try:
+        latencies = latency_plan(names, args.latency_ms, reports)
+    except (ValueError, OSError) as error:
+        parser.error(str(error))
 
     def write() -> dict:  # after every compressor, so a run cut short keeps what it measured
         written = {
@@ -430,8 +481,8 @@ def main(argv=None) -> dict:
         if args.latency_mode != "off":  # a compile per task, every latency in it
             for task in tasks:
                 settings = dict(chosen)
-                if matched:  # DepthCache's rho at the first latency
-                    first = results[task.name][f"depthcache@{args.latency_ms[0]:g} ms"]
+                if matched:  # DepthCache's rho at its first latency
+                    first = results[task.name][latencies["depthcache"][0][0]]
                     settings["retention"] = round(first["retention_rho"], 4)
                 cfg = rollout.make_loop_config(
                     task,
@@ -441,12 +492,16 @@ def main(argv=None) -> dict:
                     latency_mode=args.latency_mode,
                 )
                 text = rollout.instruction_tokens(cfg)
+                same = distinct_delays([ms for _, ms in latencies[name]], task.control_dt)
                 per_ms = evaluate_latencies(
-                    cfg, params, text, args.seeds, args.seed, args.latency_ms, mesh, args.chunk
-                )
-                for ms, r in per_ms.items():
-                    results[task.name][f"{name}@{ms:g} ms"] = r | {"overrides": settings}
-                    report(f"{name}@{ms:g} ms", task.name, r, mesh)
+                    cfg, params, text, args.seeds, args.seed, sorted(set(same.values())), mesh,
+                    args.chunk,
+                )  # fmt: skip
+                for row, ms in latencies[name]:
+                    r = per_ms[same[ms]] | {"latency_ms": ms, "overrides": settings}
+                    r |= {"same_delay_as_ms": same[ms]} if same[ms] != ms else {}
+                    results[task.name][row] = r
+                    report(row, task.name, r, mesh)
         elif matched or len(tasks) == 1:  # a compile per task
             for task in tasks:
                 settings = dict(chosen)
@@ -583,7 +638,9 @@ def write_task(args, argv, task, model, note, overrides, results: dict, mesh, nu
         "firings per episode; chunk Δ: mean |a| change between consecutive chunks' overlap; "
         "completion: simulated seconds to success (successful seeds), recovery: simulated seconds "
         "from the push to the grasp (perturb); `name@X ms`: the world kept going X ms per model "
-        f"call ({args.latency_mode}; docs/latency.md). "
+        f"call ({args.latency_mode}; docs/latency.md), `name@TAG (X ms)`: the compressor's own "
+        "policy time in the TAG bench_latency report; latencies that wait the same number of "
+        "control steps share one rollout. "
         "Compile and run times marked * are one call shared by several tasks (--tasks).",
         "",
         "| compressor | settings | success | 95 % CI | tokens/call | ρ | re-inits/ep | chunk Δ | "

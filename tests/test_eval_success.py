@@ -54,6 +54,71 @@ def test_summary_table_means_and_deltas_against_identity(ev):
 
 
 #: Summary keys that describe the call rather than the episodes.
+REPORTS = {  # two bench_latency reports, as `latency.bench_latency_ms` reads them
+    "cpu": {"rows": [{"row": "lean", "policy_ms": 8.0}, {"row": "depthcache", "policy_ms": 5.7}]},
+    "h100": {
+        "rows": [{"row": "lean", "policy_ms": 20.6}, {"row": "depthcache", "policy_ms": 60.0}]
+    },
+}
+
+
+def test_latency_plan_gives_each_compressor_its_own_measured_time(ev):
+    plan = ev.latency_plan(["identity", "depthcache"], [0.0], REPORTS)
+    assert plan["identity"] == [("identity@cpu (8.0 ms)", 8.0), ("identity@h100 (20.6 ms)", 20.6)]
+    assert plan["depthcache"] == [
+        ("depthcache@cpu (5.7 ms)", 5.7),
+        ("depthcache@h100 (60.0 ms)", 60.0),
+    ]
+    assert ev.latency_plan(["random"], [0.0, 50.0], {}) == {
+        "random": [("random@0 ms", 0.0), ("random@50 ms", 50.0)]
+    }
+    with pytest.raises(ValueError, match=r"--latency-from \['cpu', 'h100'\]: no 'fastv' row"):
+        ev.latency_plan(["fastv"], [0.0], REPORTS)
+
+
+def test_latencies_with_the_same_wait_share_one_rollout(ev):
+    # 50 ms control steps: ⌈5.7/50⌉ = ⌈20.6/50⌉ = 1, ⌈60/50⌉ = ⌈100/50⌉ = 2, 0 ms waits none.
+    same = ev.distinct_delays([5.7, 20.6, 60.0, 0.0, 100.0], 0.05)
+    assert same == {5.7: 5.7, 20.6: 5.7, 60.0: 60.0, 0.0: 0.0, 100.0: 60.0}
+
+
+def test_latency_from_runs_each_distinct_wait_once_and_names_its_rows(ev, tmp_path, monkeypatch):
+    import json
+
+    runs = []
+
+    def fake_latencies(cfg, params, text, seeds, seed, latency_ms, mesh, chunk):
+        runs.append((cfg.compressor.name, list(latency_ms)))
+        row = {
+            "seeds": seeds, "successes": 1, "success_rate": 1 / seeds, "success_ci95": [0.0, 1.0],
+            "tokens_per_call_mean": 10.0, "retention_rho": 0.5, "reinits_per_episode": 0.0,
+            "chunk_change": 0.0, "completion_s_median": 1.0, "completion_s_p90": 2.0,
+            "recovery_s_median": None, "compile_s": 0.0, "run_s": 1.0, "episodes_per_s": 1.0,
+            "ms_per_call_per_env": 1.0, "per_device_batch": seeds, "chunk": seeds,
+            "padding_envs": 0,
+        }  # fmt: skip
+        return {ms: dict(row, latency_ms=ms) for ms in latency_ms}
+
+    monkeypatch.setattr(ev, "evaluate_latencies", fake_latencies)
+    paths = []
+    for tag, report in REPORTS.items():
+        paths.append(f"{tag}={tmp_path / f'{tag}.json'}")
+        (tmp_path / f"{tag}.json").write_text(json.dumps(report))
+    argv = [
+        "--model", "tiny", "--task", "pick_place", "--compressors", "identity,depthcache",
+        "--seeds", "2", "--max-steps", "10", "--latency-mode", "sync",
+        "--latency-from", ",".join(paths), "--out", str(tmp_path),
+    ]  # fmt: skip
+    result = ev.main(argv)
+    assert runs == [("identity", [8.0]), ("depthcache", [5.7, 60.0])]  # 20.6 waits as 8.0 does
+    rows = result["results"]
+    assert rows["identity@h100 (20.6 ms)"]["latency_ms"] == 20.6
+    assert rows["identity@h100 (20.6 ms)"]["same_delay_as_ms"] == 8.0
+    assert "same_delay_as_ms" not in rows["depthcache@h100 (60.0 ms)"]
+    with pytest.raises(SystemExit):  # a latency source needs a loop that waits
+        ev.main(["--model", "tiny", "--latency-from", paths[0], "--out", str(tmp_path)])
+
+
 TIMING_KEYS = ("compile_s", "run_s", "episodes_per_s", "ms_per_call_per_env", "padding_envs")
 TIMING_KEYS += ("tasks_in_compile", "per_device_batch", "chunk")
 
