@@ -27,6 +27,8 @@ Usage::
     python experiments/sweep_success.py --model tiny --seeds 2 --max-steps 20 --sweeps r_max \\
         --r-max 0.3,0.9                                                         # CPU smoke
     JAX_PLATFORMS=cuda python experiments/sweep_success.py --seeds 128 --budget-s 480   # GPU
+    python experiments/sweep_success.py --merge a/sweep_success_cpu.json,b/sweep_success_cpu.json \\
+        --out merged        # two CPU processes, one sweep each: one table, one plot per task
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ xla_flags.configure()  # before any JAX computation
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import json  # noqa: E402
 import pathlib  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -131,6 +134,11 @@ def render(result: dict) -> list[str]:
         f"- policy: {result['policy']}; {result['weights']}",
         f"- {result['seeds']} held-out seeds per point (`split(key({result['seed']}))`), "
         f"{result['execute']} actions executed per call",
+        *(
+            f"- merged run {i}: `{run['command']}` at `{run['git_commit']}` on {run['device']}, "
+            f"{run['date']}"
+            for i, run in enumerate(result.get("merged_from", []))
+        ),
         "",
         "Success over episode 0 of every seed, 95 % Wilson interval; chunk Δ: mean |a| change "
         "between consecutive chunks' overlap; re-inits: eq. (4) firings per episode.",
@@ -208,6 +216,39 @@ def plot(task: str, rows: list[dict], path: pathlib.Path) -> None:
     plt.close(fig)
 
 
+def merge(paths, argv=None) -> dict:
+    """One result from the JSON files of several runs (e.g. two CPU processes, one sweep each):
+    every run's rows per task in the order given, each row keeping its run's command, commit and
+    date (``run``); the merged record's own provenance is this call's."""
+    runs = [json.loads(pathlib.Path(path).read_text()) for path in paths]
+    fields = ("seeds", "seed", "policy", "weights", "execute")
+    differ = [f for f in fields if len({json.dumps(r.get(f)) for r in runs}) > 1]
+    if differ:
+        raise SystemExit(f"--merge: the runs differ in {differ}; merge only like with like")
+    result = {
+        **run_record("sweep_success", __file__, argv),
+        **{f: runs[0].get(f) for f in fields},
+        "merged_from": [
+            {k: r[k] for k in ("command", "git_commit", "date", "device")} for r in runs
+        ],
+        "tasks": {},
+        "not_run": [label for r in runs for label in r["not_run"]],
+    }
+    for index, run in enumerate(runs):
+        for task, rows in run["tasks"].items():
+            result["tasks"].setdefault(task, []).extend(dict(row, run=index) for row in rows)
+    return result
+
+
+def write_merged(result: dict, out: pathlib.Path) -> dict:
+    """``sweep_success_merged.{json,md}`` and one plot per task under ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    for task, rows in result["tasks"].items():
+        plot(task, rows, out / f"sweep_success_{task}_merged.png")
+    write_results(str(out / "sweep_success_merged"), result, render(result))
+    return result
+
+
 def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="pick_place,perturb")
@@ -229,8 +270,13 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
         "--chunk", type=int, default=None, help="environments per vmap (default: all at once)"
     )
     parser.add_argument("--budget-s", type=float, default=float("inf"))
+    parser.add_argument(
+        "--merge", default=None, metavar="A.json,B.json", help="merge runs' results, run nothing"
+    )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
+    if args.merge:
+        return write_merged(merge(args.merge.split(","), argv), pathlib.Path(args.out))
     floats = lambda text: [float(x) for x in text.split(",") if x.strip()]  # noqa: E731
     names = lambda text: [x.strip() for x in text.split(",") if x.strip()]  # noqa: E731
     points = plan(

@@ -110,3 +110,31 @@ def test_fastv_points_fit_a_two_layer_model(sweep):
     wrong = sweep.Point("curve", "fastv", (("prune_layer", 2),))
     with pytest.raises(ValueError, match="prune_layer"):
         sweep.loop_config(base, model, wrong, execute=5)
+
+
+def test_merge_keeps_every_run_and_refuses_unlike_runs(sweep, tmp_path):
+    def run(name, seeds, compressor):
+        row = {"sweep": "curve", "compressor": compressor, "settings": {}, "result": {
+            "seeds": seeds, "successes": 1, "success_rate": 0.5, "success_ci95": [0.1, 0.9],
+            "tokens_per_call_mean": 10.0, "retention_rho": 0.5, "chunk_change": 0.1,
+            "reinits_per_episode": 0.0, "compile_s": 0.0}}  # fmt: skip
+        record = {
+            "command": f"python sweep {name}", "git_commit": name, "date": "d", "device": "cpu",
+            "seeds": seeds, "seed": 0, "policy": "tiny", "weights": "w", "execute": 5,
+            "tasks": {"perturb": [row]}, "not_run": [f"{name} point"],
+        }  # fmt: skip
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(record))
+        return str(path)
+
+    a, b = run("a", 2, "identity"), run("b", 2, "random")
+    merged = sweep.main(["--merge", f"{a},{b}", "--out", str(tmp_path / "m")])
+    rows = merged["tasks"]["perturb"]
+    assert [(r["compressor"], r["run"]) for r in rows] == [("identity", 0), ("random", 1)]
+    assert [m["git_commit"] for m in merged["merged_from"]] == ["a", "b"]
+    assert merged["not_run"] == ["a point", "b point"]
+    page = (tmp_path / "m" / "sweep_success_merged.md").read_text()
+    assert "merged run 1: `python sweep b` at `b`" in page
+    assert (tmp_path / "m" / "sweep_success_perturb_merged.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit, match="differ in \\['seeds'\\]"):
+        sweep.merge([a, run("c", 4, "random")])
