@@ -148,13 +148,31 @@ def control_step(row: Row, loop, buckets, driver_fn, stats: dict):
     return loop
 
 
-def run_row(row: Row, calls: int, buckets, driver_fn, seed: int) -> dict:
-    stats: dict = {}
-    start = time.perf_counter()
-    compile_s = deploy.BACKEND_COMPILES["seconds"]
-    loop = deploy._init_loop(row.cfg, jax.random.key(seed))
+def run_rows(rows: list[Row], calls: int, buckets, driver_fn, seed: int) -> list[dict]:
+    """Every row's ``calls`` model calls, taken in turn (call 1 of each row, then call 2, ...),
+    so that a drift of the machine's speed (another process, the clock) falls on every row alike
+    rather than on whichever row ran during it; one row alone is `run_row`."""
+    stats: list[dict] = [{} for _ in rows]
+    loops = [deploy._init_loop(row.cfg, jax.random.key(seed)) for row in rows]
+    spent, compiled = [0.0] * len(rows), [0.0] * len(rows)
     for _ in range(calls):
-        loop = control_step(row, loop, buckets, driver_fn, stats)
+        for index, row in enumerate(rows):
+            start, compile_s = time.perf_counter(), deploy.BACKEND_COMPILES["seconds"]
+            loops[index] = control_step(row, loops[index], buckets, driver_fn, stats[index])
+            spent[index] += time.perf_counter() - start
+            compiled[index] += deploy.BACKEND_COMPILES["seconds"] - compile_s
+    return [
+        row_result(row, s, calls, t, c)
+        for row, s, t, c in zip(rows, stats, spent, compiled, strict=True)
+    ]
+
+
+def run_row(row: Row, calls: int, buckets, driver_fn, seed: int) -> dict:
+    return run_rows([row], calls, buckets, driver_fn, seed)[0]
+
+
+def row_result(row: Row, stats: dict, calls: int, row_s: float, compile_s: float) -> dict:
+    """One row's medians over the calls that compiled nothing, and its per-call record."""
     clean = [i for i, c in enumerate(stats["compiled"]) if c == 0]
     med = lambda key: float(np.median([stats[key][i] for i in clean])) if clean else float("nan")
     result = {
@@ -170,8 +188,8 @@ def run_row(row: Row, calls: int, buckets, driver_fn, seed: int) -> dict:
             key: med(key)
             for key in ("observe_ms", "compress_ms", "read_ms", "model_ms", "physics_ms", "call_ms")
         },
-        "row_s": time.perf_counter() - start,
-        "compile_s": deploy.BACKEND_COMPILES["seconds"] - compile_s,
+        "row_s": row_s,
+        "compile_s": compile_s,
         "per_call_counts": stats["counts"],
         "per_call_buckets": stats["buckets"],
         "per_call_model_ms": stats["model_ms"],
@@ -266,7 +284,9 @@ def markdown(info: dict) -> str:
         f"{'×'.join(map(str, info.get('resolution', (224, 224))))} renders",
         "",
         *(f"- {k}: `{v}`" for k, v in info["provenance"].items()),
-        f"- {info['calls']} model calls per row; medians over the calls that compiled nothing (ms)",
+        f"- {info['calls']} model calls per row"
+        + (", the rows' calls taken in turn" if info.get("interleaved") else "")
+        + "; medians over the calls that compiled nothing (ms)",
         "- observe = render both cameras + the image encoder; policy = compressor + host read + "
         "model; call = the whole control step (render + encoder, "
         "compressor, read, model, MJX); speedup = baseline policy / row policy; call bound = lean "
@@ -348,6 +368,11 @@ def main(argv=None):
         help="the baselines' kept share (e.g. DepthCache's measured ρ; default: their own)",
     )
     parser.add_argument("--small", action="store_true", help="= --model tiny (CPU smoke)")
+    parser.add_argument(
+        "--interleave",
+        action="store_true",
+        help="take the rows' calls in turn (a noisy CPU: drift falls on every row alike)",
+    )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
     started = time.perf_counter()
@@ -410,27 +435,37 @@ def main(argv=None):
         "provenance": provenance(), "model": model.name, "weights": weights, "dtype": model.dtype,
         "resolution": resolution, "retention": args.retention, "task": args.task,
         "driver": args.driver,
-        "calls": args.calls, "lean_text_tokens": valid, "buckets": list(buckets), "rows": [],
+        "calls": args.calls, "interleaved": args.interleave, "lean_text_tokens": valid, "buckets": list(buckets), "rows": [],
         "fit": summarize([], num_tokens), "not_run": [],
         "setup_s": time.perf_counter() - started,
     }  # fmt: skip
+    if args.interleave:  # every row's calls in turn: one pass, no budget between rows
+        plan = [(label, make()) for label, make in plan]
+        results = run_rows([row for _, row in plan], args.calls, buckets, driver_fn, args.seed)
+        for (label, _), result in zip(plan, results, strict=True):
+            add_result(info, label, result, num_tokens, stem)
+        plan = []
     for label, make in plan:
         if time.perf_counter() - started > args.budget_s:
             info["not_run"].append(label)
             print(f"[budget] skipped {label}", flush=True)
             continue
         print(f"[{time.perf_counter() - started:6.1f}s] row {label}", flush=True)
-        row = make()
-        result = run_row(row, args.calls, buckets, driver_fn, args.seed)
-        result["row"] = label
-        info["rows"].append(result)
-        info["fit"] = summarize(info["rows"], num_tokens)
-        brief = {k: v for k, v in result.items() if not k.startswith("per_call")}
-        print(json.dumps(brief), flush=True)
-        write(stem, info)
+        result = run_row(make(), args.calls, buckets, driver_fn, args.seed)
+        add_result(info, label, result, num_tokens, stem)
     write(stem, info)
     print(markdown(info))
     return info
+
+
+def add_result(info: dict, label: str, result: dict, num_tokens: int, stem) -> None:
+    """A row's result into ``info`` (the fit and speedups refreshed), printed and written."""
+    result["row"] = label
+    info["rows"].append(result)
+    info["fit"] = summarize(info["rows"], num_tokens)
+    brief = {k: v for k, v in result.items() if not k.startswith("per_call")}
+    print(json.dumps(brief), flush=True)
+    write(stem, info)
 
 
 def write(stem: pathlib.Path, info: dict) -> None:
