@@ -556,11 +556,25 @@ def summary_table(results: dict[str, dict[str, dict]], seeds: int) -> dict:
             row["mean_success"] = float(np.mean(list(row["success"].values())))
             row["mean_rho"] = float(np.mean(list(row["rho"].values())))
         rows[name] = row
-    base = rows.get("identity", {}).get("mean_success")
-    for row in rows.values():
+    for name, row in rows.items():
+        base = rows.get(reference_row(name, rows), {}).get("mean_success")
         if base is not None and row["mean_success"] is not None:
             row["delta_pp"] = round(100.0 * (row["mean_success"] - base), 2)
     return {"tasks": tasks, "seeds_per_task": seeds, "rows": rows}
+
+
+def reference_row(name: str, names) -> str | None:
+    """The uncompressed row ``name`` is compared with: ``identity``, or for a row under latency
+    (``name@50 ms``, ``name@cpu (5.3 ms)``) the identity row at the same latency or from the same
+    report (``identity@50 ms``, ``identity@cpu (5.4 ms)``); None when there is none.
+
+    >>> reference_row("random@cpu (4.9 ms)", ["identity@cpu (5.4 ms)", "identity@h100 (20.6 ms)"])
+    'identity@cpu (5.4 ms)'
+    """
+    if "@" not in name:
+        return "identity"
+    where = lambda n: n.split("@", 1)[1].split(" (")[0]  # noqa: E731
+    return next((n for n in names if n.startswith("identity@") and where(n) == where(name)), None)
 
 
 def render_summary(summary: dict) -> list[str]:

@@ -53,6 +53,21 @@ def test_summary_table_means_and_deltas_against_identity(ev):
     assert "| random | 0.200 (0.60) | – | – | – | – |" in page
 
 
+def test_rows_under_latency_compare_with_identity_at_the_same_latency(ev):
+    r = lambda s: {"success_rate": s, "retention_rho": 1.0}  # noqa: E731
+    results = {"sort": {
+        "identity@cpu (5.4 ms)": r(0.9), "identity@h100 (20.6 ms)": r(0.5),
+        "random@cpu (4.9 ms)": r(0.6), "random@h100 (18.4 ms)": r(0.4),
+        "identity@50 ms": r(0.8), "random@50 ms": r(0.2), "random@100 ms": r(0.1),
+    }}  # fmt: skip
+    rows = ev.summary_table(results, seeds=64)["rows"]
+    assert rows["random@cpu (4.9 ms)"]["delta_pp"] == pytest.approx(100 * (0.6 - 0.9))
+    assert rows["random@h100 (18.4 ms)"]["delta_pp"] == pytest.approx(100 * (0.4 - 0.5))
+    assert rows["random@50 ms"]["delta_pp"] == pytest.approx(100 * (0.2 - 0.8))
+    assert rows["random@100 ms"]["delta_pp"] is None  # no identity at 100 ms
+    assert rows["identity@h100 (20.6 ms)"]["delta_pp"] == 0.0
+
+
 #: Summary keys that describe the call rather than the episodes.
 REPORTS = {  # two bench_latency reports, as `latency.bench_latency_ms` reads them
     "cpu": {"rows": [{"row": "lean", "policy_ms": 8.0}, {"row": "depthcache", "policy_ms": 5.7}]},
