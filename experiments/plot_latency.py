@@ -38,7 +38,8 @@ def row_times(result: dict) -> dict[str, np.ndarray]:
 
 def sweep_points(results: list[dict]) -> dict[tuple[str, str], list[tuple[float, float, float]]]:
     """``{(compressor, mode): [(ms, success rate, median completion s), ...]}`` sorted by ms,
-    over every ``name@X ms`` row of the given `eval_success` results (one task each)."""
+    over every ``name@X ms`` row of the given `eval_success` results (one task each); a row run
+    with ``--set`` overrides is its own line, ``name (field=value)``."""
     lines: dict[tuple[str, str], list] = {}
     for result in results:
         for name, r in result["results"].items():
@@ -46,7 +47,9 @@ def sweep_points(results: list[dict]) -> dict[tuple[str, str], list[tuple[float,
                 continue
             median = r.get("completion_s_median")
             point = (r["latency_ms"], r["success_rate"], np.nan if median is None else median)
-            lines.setdefault((name.split("@")[0], r["latency_mode"]), []).append(point)
+            settings = ", ".join(f"{k}={v}" for k, v in (r.get("overrides") or {}).items())
+            label = name.split("@")[0] + (f" ({settings})" if settings else "")
+            lines.setdefault((label, r["latency_mode"]), []).append(point)
     return {key: sorted(points) for key, points in lines.items()}
 
 

@@ -39,13 +39,16 @@ def test_sweep_points_are_per_compressor_and_mode_sorted_by_latency(plots):
             "identity": {"success_rate": 1.0},  # a row of the waiting loop: not on the curve
         }},
         {"task": "perturb", "results": {"identity@0 ms": row(0.0, "async", 1.0, [], median=4.0)}},
+        {"task": "perturb", "results": {"depthcache@0 ms": dict(
+            row(0.0, "sync", 1.0, [], median=3.0), overrides={"aux_merge_ratio": 0.25})}},
     ]  # fmt: skip
     points = plots.sweep_points(results)
     assert points[("identity", "sync")] == [(0.0, 1.0, 4.0), (100.0, 0.5, 6.0)]
     assert points[("identity", "async")] == [(0.0, 1.0, 4.0)]
     ((ms, success, median),) = points[("depthcache", "sync")]
     assert (ms, success) == (0.0, 0.75) and np.isnan(median)
-    assert set(points) == {("identity", "sync"), ("identity", "async"), ("depthcache", "sync")}
+    assert points[("depthcache (aux_merge_ratio=0.25)", "sync")] == [(0.0, 1.0, 3.0)]
+    assert len(points) == 4  # identity sync and async, depthcache with and without the override
 
 
 def test_main_writes_one_png_per_task_or_sweep(plots, tmp_path):
