@@ -34,16 +34,17 @@ Run (GPU machine)::
     JAX_PLATFORMS=cuda python experiments/bench_latency.py --calls 24 --budget-s 240
 
 The trained CPU policy (``--model policy_cpu``: the shipped checkpoint in fp32 at its 64² renders,
-its own actions executed, no ``openpi`` row: that layout needs a third camera)::
+its own actions executed, no ``openpi`` row: that layout needs a third camera), the baselines at
+DepthCache's ρ and the rows' calls interleaved against the CPU's drift::
 
-    python experiments/bench_latency.py --model policy_cpu --calls 48
+    python experiments/bench_latency.py --model policy_cpu --calls 96 --retention 0.63 --interleave
 
 CPU smoke run (tiny model, 32² renders)::
 
     python experiments/bench_latency.py --small
 
-Writes ``bench_latency_<device>[_policy_cpu|_small].{json,md}`` under ``--out`` (command, commit, device, date),
-rewritten after every row.
+Writes ``bench_latency_<device>[_policy_cpu|_small].{json,md}`` under ``--out`` (command, commit,
+device, date), rewritten after every row.
 """
 
 from __future__ import annotations

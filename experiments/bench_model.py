@@ -2,8 +2,8 @@
 
 Random pi0.5-sized weights drawn on the device in bf16 (`models.random_params`: every layer live,
 the adaptive norms included; ``--model policy_cpu``: the CPU preset in the fp32 it trains and runs
-in, without openpi's 3-camera layout), batch 1. For each layout and horizon it times, on the fast runtime
-(`models.fast`, the default of `encode_images` / `sample_actions`, weights laid out once by
+in, without openpi's 3-camera layout), batch 1. For each layout and horizon it times, on the fast
+runtime (`models.fast`, the default of `encode_images` / `sample_actions`, weights laid out once by
 `prepare_params`) and on the reference runtime (the linen modules with openpi's scans):
 
 - ``encode``: SigLIP + projector over the layout's cameras;
