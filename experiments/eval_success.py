@@ -410,8 +410,11 @@ def main(argv=None) -> dict:
         parser.error(f"--latency-ms {args.latency_ms!r}: comma-separated numbers of ms")
     if not args.latency_ms or min(args.latency_ms) < 0:
         parser.error(f"--latency-ms {args.latency_ms}: need one or more values >= 0")
-    reports = dict(item.split("=", 1) for item in (args.latency_from or "").split(",") if item)
-    if args.latency_from is not None and (not reports or args.latency_mode == "off"):
+    items = [item for item in (args.latency_from or "").split(",") if item]
+    reports = dict(item.split("=", 1) for item in items if "=" in item)
+    if args.latency_from is not None and (
+        not reports or len(reports) < len(items) or args.latency_mode == "off"
+    ):
         parser.error(f"--latency-from {args.latency_from!r}: TAG=REPORT,... with --latency-mode")
 
     try:
