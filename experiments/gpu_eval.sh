@@ -10,6 +10,8 @@
 # git-ignored .ckpt/ (carry [".whl", ".ckpt"]), passed as the first argument:
 #   run(command="bash experiments/gpu_eval.sh .ckpt/policy_cpu.tar <commit>",
 #       carry=[".whl", ".ckpt"], timeout_s=600)
+# Environment: COMPRESSORS=a,b (default: every registered one), SEEDS (128), SEED (0, the evaluation
+# seeds; 7 are the calibration seeds), TABLE_S (the table's timeout, 400 s), TABLE=0 (sweeps alone).
 # Writes under $OUT: results/eval_success_<task>_<gpu>.{json,md} (4 tasks) and the summary table
 # results/eval_success_summary_<gpu>.{json,md} (Tables I / III shape),
 # results/sweep_success_<gpu>.{json,md} and its plots, all as one results.tar, and gpu_eval.log.
@@ -29,11 +31,11 @@ say "checkpoint $CHECKPOINT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>&1 | tee -a "$LOG"
 
 ALL=identity,depthcache,depthcache_no_aux,depthcache_no_partition,depthcache_no_progressive
-ALL=$ALL,depthcache_no_protection,depthcache_no_reinit,fastv,tome_uniform,random,pool2x2
+ALL=${COMPRESSORS:-$ALL,depthcache_no_protection,depthcache_no_reinit,fastv,tome_uniform,random,pool2x2}
 if [[ "${TABLE:-1}" == 1 ]]; then  # TABLE=0: the sweeps alone
   say "eval_success: every compressor, every task"
-  timeout 400 python3 experiments/eval_success.py --model "${MODEL:-policy_cpu}" --tasks all \
-    --seeds "${SEEDS:-128}" --match-rho --compressors "$ALL" --checkpoint "$CHECKPOINT" \
+  timeout "${TABLE_S:-400}" python3 experiments/eval_success.py --model "${MODEL:-policy_cpu}" --tasks all \
+    --seeds "${SEEDS:-128}" --seed "${SEED:-0}" --match-rho --compressors "$ALL" --checkpoint "$CHECKPOINT" \
     --out "$OUT/results" 2>&1 | grep -v 'Failed to import' | tee -a "$LOG"
 fi
 
