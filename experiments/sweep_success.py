@@ -9,6 +9,8 @@ Sweeps (``--sweeps``, any of):
   share is a `retention` field), plus ``identity`` at ρ = 1 and DepthCache at its default and at
   each ``--r-max`` (its ρ is measured, not set: the r_max sweep gives DepthCache's points);
 - ``r_max``: DepthCache with r_max ∈ ``--r-max`` (r_min clipped to ≤ r_max): success and ρ;
+- ``aux``: DepthCache with the wrist view's Merge ratio ``aux_merge_ratio`` ∈ ``--aux-ratios``
+  (the curve includes these too: with r_max they are DepthCache's points on the ρ frontier);
 - ``eta``: DepthCache with η = 1/W ∈ ``--etas`` (``merge_window`` W = round(1/η)): success, ρ
   and the chunk-to-chunk action change (`eval_success.chunk_change`);
 - ``reinit``: DepthCache with ``reinit_change`` ∈ absolute (the paper), increase, unoccluded:
@@ -56,7 +58,7 @@ from depthcache_jax import compressors, progress, rollout, sharding, sim  # noqa
 from depthcache_jax.cli import fit_compressor, resolve_loop, shared_checkpoint  # noqa: E402
 from depthcache_jax.config import DepthCacheConfig  # noqa: E402
 
-SWEEPS = ("curve", "r_max", "eta", "reinit")
+SWEEPS = ("curve", "r_max", "aux", "eta", "reinit")
 REINIT_CHANGES = ("absolute", "increase", "unoccluded")
 
 
@@ -74,7 +76,9 @@ class Point:
         return f"{self.compressor}" + (f" ({shown})" if shown else "")
 
 
-def plan(sweeps, rhos, r_maxes, etas, curve_compressors, r_min: float | None = None) -> list[Point]:
+def plan(
+    sweeps, rhos, r_maxes, etas, curve_compressors, r_min: float | None = None, aux_ratios=()
+) -> list[Point]:
     """The points of ``sweeps`` in run order, each evaluated once (a point two sweeps share, e.g.
     DepthCache at an r_max of the curve, is listed under the first). An r_max point keeps
     ``r_min`` (default: DepthCache's) clipped to at most r_max.
@@ -102,6 +106,9 @@ def plan(sweeps, rhos, r_maxes, etas, curve_compressors, r_min: float | None = N
             for r_max in r_maxes:
                 settings = (("r_max", float(r_max)), ("r_min", min(r_min, float(r_max))))
                 add(Point("r_max", "depthcache", settings))
+        if sweep in ("curve", "aux"):
+            for ratio in aux_ratios:
+                add(Point("aux", "depthcache", (("aux_merge_ratio", float(ratio)),)))
         if sweep == "eta":
             for eta in etas:
                 add(Point("eta", "depthcache", (("merge_window", max(1, round(1.0 / eta))),)))
@@ -181,9 +188,11 @@ def plot(task: str, rows: list[dict], path: pathlib.Path) -> None:
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     by_name: dict[str, list] = {}
     for row in rows:
-        if row["sweep"] in ("curve", "r_max"):
+        if row["sweep"] in ("curve", "r_max", "aux"):
             r = row["result"]
-            by_name.setdefault(row["compressor"], []).append(
+            # DepthCache's two frontiers apart: r_max moves the primary view, the ratio the wrist
+            name = row["compressor"] + (f" ({row['sweep']})" if row["sweep"] != "curve" else "")
+            by_name.setdefault(name, []).append(
                 (r["retention_rho"], r["success_rate"])
             )
     for name, pts in sorted(by_name.items()):
@@ -258,6 +267,7 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
     parser.add_argument("--sweeps", default=",".join(SWEEPS))
     parser.add_argument("--rhos", default="1.0,0.9,0.8,0.7,0.6,0.5,0.4,0.3")
     parser.add_argument("--r-max", default="0.3,0.5,0.7,0.9")
+    parser.add_argument("--aux-ratios", default="0.3,0.45,0.75,0.9")
     parser.add_argument("--etas", default="0.05,0.1,0.2,0.5,1.0")
     parser.add_argument("--curve-compressors", default="tome_uniform,random,pool2x2,fastv")
     parser.add_argument("--seeds", type=int, default=128)
@@ -298,6 +308,7 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
         floats(args.r_max),
         floats(args.etas),
         names(args.curve_compressors),
+        aux_ratios=floats(args.aux_ratios),
     )
     start = time.perf_counter()
     device = jax.devices()[0]

@@ -39,6 +39,16 @@ def test_plan_lists_each_point_once_in_order(sweep):
         sweep.plan(["nope"], [], [], [], [])
 
 
+def test_plan_aux_points_follow_the_r_max_points(sweep):
+    """The wrist ratio points belong to the curve too (DepthCache's frontier), listed once."""
+    points = sweep.plan(["curve", "aux"], [], [0.9], [], [], aux_ratios=[0.3, 0.9])
+    assert [(p.sweep, p.label) for p in points[2:]] == [
+        ("r_max", f"depthcache (r_max=0.9, r_min={DepthCacheConfig().r_min})"),
+        ("aux", "depthcache (aux_merge_ratio=0.3)"),
+        ("aux", "depthcache (aux_merge_ratio=0.9)"),
+    ]
+
+
 def test_every_point_evaluates_its_own_config(sweep, tmp_path):
     seen = []
 
@@ -60,22 +70,23 @@ def test_every_point_evaluates_its_own_config(sweep, tmp_path):
     argv = [
         "--model", "tiny", "--tasks", "pick_place,perturb", "--seeds", "2", "--max-steps", "10",
         "--sweeps", "curve,eta,reinit", "--rhos", "0.5", "--r-max", "0.9", "--etas", "1.0",
-        "--curve-compressors", "tome_uniform", "--chunk", "3", "--out", str(tmp_path),
+        "--aux-ratios", "0.45", "--curve-compressors", "tome_uniform", "--chunk", "3", "--out", str(tmp_path),
     ]  # fmt: skip
     result = sweep.main(argv, evaluate_tasks=fake_evaluate)
     names = [c.name for c in seen]
     assert (
         names
-        == ["identity", "depthcache", "tome_uniform", "depthcache", "depthcache"]
+        == ["identity", "depthcache", "tome_uniform", "depthcache", "depthcache", "depthcache"]
         + ["depthcache"] * 3
     )
     assert seen[2].config.retention == 0.5
     assert (seen[3].config.r_max, seen[3].config.r_min) == (0.9, DepthCacheConfig().r_min)
-    assert seen[4].config.merge_window == 1
-    assert [c.config.reinit_change for c in seen[5:]] == ["absolute", "increase", "unoccluded"]
+    assert seen[4].config.aux_merge_ratio == 0.45
+    assert seen[5].config.merge_window == 1
+    assert [c.config.reinit_change for c in seen[6:]] == ["absolute", "increase", "unoccluded"]
     saved = json.loads((tmp_path / "sweep_success_cpu.json").read_text())
-    assert len(saved["tasks"]["pick_place"]) == 8 and saved == json.loads(json.dumps(result))
-    assert len(saved["tasks"]["perturb"]) == 8  # one call per point served both tasks
+    assert len(saved["tasks"]["pick_place"]) == 9 and saved == json.loads(json.dumps(result))
+    assert len(saved["tasks"]["perturb"]) == 9  # one call per point served both tasks
     page = (tmp_path / "sweep_success_cpu.md").read_text()
     assert "| eta | depthcache | merge_window=1 |" in page and "git commit" in page
     for task in ("pick_place", "perturb"):
