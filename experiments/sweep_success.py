@@ -192,9 +192,7 @@ def plot(task: str, rows: list[dict], path: pathlib.Path) -> None:
             r = row["result"]
             # DepthCache's two frontiers apart: r_max moves the primary view, the ratio the wrist
             name = row["compressor"] + (f" ({row['sweep']})" if row["sweep"] != "curve" else "")
-            by_name.setdefault(name, []).append(
-                (r["retention_rho"], r["success_rate"])
-            )
+            by_name.setdefault(name, []).append((r["retention_rho"], r["success_rate"]))
     for name, pts in sorted(by_name.items()):
         pts.sort()
         axes[0].plot(*zip(*pts, strict=True), marker="o", label=name)
