@@ -74,6 +74,7 @@ from depthcache_jax import (  # noqa: E402
     compressors,
     diagnostics,
     latency,
+    mappings,
     progress,
     rollout,
     sharding,
@@ -525,6 +526,9 @@ def main(argv=None) -> dict:
 
     # One unit per compressor; each compiled call has its own bar over its chunks (rollout_seeds).
     for name in progress.track(names, "eval_success", unit="compressor", watchdog=None):
+        # Every compressor compiles its own loops: give the last one's code back before the
+        # process nears the kernel's cap on mappings (depthcache_jax.mappings).
+        mappings.release_if_near_limit()
         # FastV's default layer 2 does not exist in a 2-layer model: clipped unless --set gives it.
         compressor, fitted = fit_compressor(compressors.get(name), model, overrides)
         if fitted:

@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT))
 import eval_success  # noqa: E402
 from common import device_tag, run_record, write_results  # noqa: E402
 
-from depthcache_jax import compressors, progress, rollout, sharding, sim  # noqa: E402
+from depthcache_jax import compressors, mappings, progress, rollout, sharding, sim  # noqa: E402
 from depthcache_jax.cli import fit_compressor, resolve_loop, shared_checkpoint  # noqa: E402
 from depthcache_jax.config import DepthCacheConfig  # noqa: E402
 
@@ -332,6 +332,7 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
         if time.perf_counter() - start > args.budget_s:
             result["not_run"].append(point.label)
             continue
+        mappings.release_if_near_limit()  # every point compiles anew (depthcache_jax.mappings)
         cfg = loop_config(base, model, point, args.execute)
         together = evaluate_tasks(cfg, params, sims, args.seeds, args.seed, chunk=args.chunk)
         for task in tasks:

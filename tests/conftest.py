@@ -11,7 +11,10 @@ from depthcache_jax import xla_flags  # noqa: E402
 
 xla_flags.configure()
 
+import pytest  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
+
+from depthcache_jax import mappings  # noqa: E402
 
 _COMMON = dict(
     deadline=None,
@@ -24,3 +27,11 @@ settings.register_profile("ci", derandomize=True, max_examples=15, **_COMMON)
 # saved in .hypothesis/ and replayed first on the next run.
 settings.register_profile("random", derandomize=False, max_examples=200, **_COMMON)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(autouse=True)
+def _release_executables_near_the_mapping_limit():
+    """A test worker compiles a few hundred programs, near the kernel's cap on mappings
+    (`depthcache_jax.mappings`): past half of it, JAX's caches are cleared after the test."""
+    yield
+    mappings.release_if_near_limit(0.5)

@@ -41,6 +41,7 @@ PACKAGE_LAYERS: list[tuple[tuple[str, ...], ...]] = [
             "overrides",
             "latency",
             "xla_flags",
+            "mappings",
             "sharding",
             "progress",
         ),
