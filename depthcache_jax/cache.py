@@ -5,23 +5,42 @@ warmup (N frames, pass-through) → partition → progressive merge → change d
 region | re-initialize); every auxiliary view follows the two-state machine. Both phases are
 `branch.cond` branches: on the CPU only the live branch runs; on a GPU both run and the result is
 selected (no host round trip), which is also what ``vmap`` does everywhere.
+
+Two kinds of frame (docs/step-cost.md). A *steady* frame (warmup pass-through, or merging with no
+merge scheduled) needs only the patch depth pushed into the history, the change tests, the
+non-finite check and the carried topology applied as one segment mean per view. A *topology* frame
+(initialization, merges added, restore, re-initialization) also does the heavy work, each part
+under a `branch.cond` on a traced predicate, so a steady frame skips it on the CPU at batch 1:
+
+* the depth-edge map P_edge, read only by initialization, is computed inside it;
+* a frame with nothing scheduled matches nothing: the split of excluded patches, the bipartite
+  rounds and the rejoin run only when some region wants merges, and inside `matching.merge_rounds`
+  a round runs only while one still does;
+* the non-finite check (one `isfinite` pass over every view) runs every frame; the replacement
+  value is computed only when a token is non-finite, and written into those tokens' output slots
+  only, never as a copy of every view (`_nonfinite_fill`).
+
+Each skip is exact: the skipped work would have returned its input unchanged (tests/test_step_cost.py
+runs this step against a frozen copy of the step before the split and asserts identical bits).
 """
 
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
 
 from depthcache_jax import branch
 from depthcache_jax.auxiliary import aux_reduce, aux_transition
 from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.depth import edge_strength, patch_depth, robot_patches
-from depthcache_jax.matching import merge_rounds, reduce_views
+from depthcache_jax.matching import group_tokens, merge_rounds, reduce_views
 from depthcache_jax.partition import partition
 from depthcache_jax.protection import protection_set
-from depthcache_jax.sanitize import rejoin, sanitize_views, split_out
+from depthcache_jax.sanitize import nonfinite_tokens, rejoin, split_out
 from depthcache_jax.schedule import (
     moving_patches,
     push_history,
@@ -47,6 +66,20 @@ _COUNTER_MAX = 2**31 - 2
 def _bump(counter, amount=1):
     """Saturating counter increment (counters never wrap)."""
     return jnp.minimum(counter + amount, _COUNTER_MAX).astype(jnp.int32)
+
+
+class _Signals(NamedTuple):
+    """The primary view's per-frame signals that the phase steps read (all ``[P]`` unless noted)."""
+
+    attention: Float[Array, " P"]  # this frame's attention (the previous call's), sanitized
+    depth: Float[Array, " P"]  # patch depth, 0 where unknown
+    known: Bool[Array, " P"]  # known depth and not under the robot
+    steady: Bool[Array, " P"]  # trusted for change detection (history, eq. (3), eq. (4))
+    raw_depth: Float[Array, "H W"]  # the pixel depth map (P_edge is computed from it at init)
+    moving: Bool[Array, " P"]  # non-static over the history (eq. (3))
+    tokens: Float[Array, "P D"]  # this frame's raw tokens (non-finite ones are excluded)
+    excluded: Bool[Array, " P"]  # out of this frame's matching (non-finite, robot, moving)
+    carrying: Bool[Array, ""]  # the gripper holds an object (gates eq. (4))
 
 
 def init(cfg: DepthCacheConfig) -> CacheState:
@@ -116,17 +149,19 @@ def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
 
 def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
     """Accumulate attention; after the N-th frame build P, the regions and their targets (t0)."""
-    attention, depth, known, steady, edge, _, _, _, _ = signals
+    depth, known = signals.depth, signals.known
     waiting = state.replace(
         warmup_count=state.warmup_count + 1,
-        attention_sum=state.attention_sum + attention,
+        attention_sum=state.attention_sum + signals.attention,
         reinit_score=jnp.zeros((), jnp.float32),
     )
 
     def initialize(state: CacheState) -> CacheState:
+        # P_edge feeds only the protection set, so the edge map is computed here, not every frame.
+        edge = edge_strength(signals.raw_depth, cfg.primary.grid, cfg.edge_relative)
         protected, attended = protection_set(
             state.attention_sum,
-            edge,
+            jnp.where(known, edge, 0.0),
             known,
             num_std=cfg.attention_std,
             edge_threshold=cfg.edge_threshold,
@@ -147,10 +182,10 @@ def _warmup_step(cfg, state: CacheState, signals) -> CacheState:
             restored=jnp.zeros((cfg.num_slots,), bool),
             assignment=jnp.arange(cfg.primary.num_patches, dtype=jnp.int32),
             init_depth=depth,
-            init_valid=steady,
+            init_valid=signals.steady,
         )
 
-    # Protection and K-Means run only on the N-th frame on the CPU at batch 1 (see `branch.cond`).
+    # The edge map, protection and K-Means run only on the N-th frame on the CPU at batch 1 (see `branch.cond`).
     return branch.cond(waiting.warmup_count >= cfg.warmup_frames, initialize, lambda s: s, waiting)
 
 
@@ -162,11 +197,11 @@ def _merging_step(cfg, state: CacheState, signals) -> CacheState:
     out of their groups, the other members merge as usual, and the carried topology takes them
     back into their groups afterwards.
     """
-    _, depth, _, steady, _, moving, tokens, bad, carrying = signals
     slots = cfg.num_slots
+    bad = signals.excluded
     identity = jnp.arange(cfg.primary.num_patches, dtype=jnp.int32)
     if cfg.use_restore and cfg.restore_scope == "region":
-        restore, _ = regions_to_restore(state.region, moving, slots, cfg.restore_fraction)
+        restore, _ = regions_to_restore(state.region, signals.moving, slots, cfg.restore_fraction)
     else:
         restore = jnp.zeros((slots,), bool)
     in_restored = (state.region >= 0) & restore[jnp.clip(state.region, 0, slots - 1)]
@@ -177,10 +212,17 @@ def _merging_step(cfg, state: CacheState, signals) -> CacheState:
         advance = jnp.full_like(advance, cfg.merge_window)
     progress = jnp.where(restore, 0, advance).astype(jnp.int32)
     wanted = scheduled_merges(state.region_target, progress, cfg.merge_window) - merged
-    split, new_rep = split_out(assignment, bad)
-    region = jnp.where(bad, PROTECTED, state.region)
-    matched, made = merge_rounds(tokens, split, region, wanted, cfg.rounds)
-    assignment = rejoin(assignment, matched, bad, new_rep)
+
+    def merge(assignment):
+        split, new_rep = split_out(assignment, bad)
+        region = jnp.where(bad, PROTECTED, state.region)
+        matched, made = merge_rounds(signals.tokens, split, region, wanted, cfg.rounds)
+        return rejoin(assignment, matched, bad, new_rep), made
+
+    # A frame with nothing scheduled matches nothing: without merges the split and the rejoin
+    # give the carried topology back unchanged (`sanitize.rejoin`), so skipping them is exact.
+    no_merge = lambda assignment: (assignment, jnp.zeros_like(wanted))
+    assignment, made = branch.cond((wanted > 0).any(), merge, no_merge, assignment)
     stepped = state.replace(
         region_progress=progress,
         region_merged=(merged + made).astype(jnp.int32),
@@ -191,15 +233,15 @@ def _merging_step(cfg, state: CacheState, signals) -> CacheState:
     if not cfg.use_reinit:
         return stepped
     score = reinit_score(
-        depth,
-        steady,
+        signals.depth,
+        signals.steady,
         state.init_depth,
         state.init_valid,
         state.attention_protected,
         cfg.reinit_change,
         cfg.static_eps,
     )
-    fire = (score > cfg.reinit_threshold) & ~carrying
+    fire = (score > cfg.reinit_threshold) & ~signals.carrying
     stepped = stepped.replace(reinit_score=score.astype(jnp.float32))
     return branch.select_tree(fire, _restart_warmup(cfg, stepped), stepped)
 
@@ -209,7 +251,7 @@ def _primary_signals(cfg: DepthCacheConfig, state: CacheState, frame: Frame, tok
     patch depths pushed into the history.
 
     Returns:
-      ``(state, (attention, depth, known, steady, edge, moving, tokens, excluded, carrying))``.
+      ``(state, signals)``: the state with the history pushed, and the frame's `_Signals`.
     """
     index = cfg.primary_index
     view = cfg.primary
@@ -225,7 +267,6 @@ def _primary_signals(cfg: DepthCacheConfig, state: CacheState, frame: Frame, tok
     known = known & ~robot
     # Change detection (history, eq. (3), eq. (4)) trusts only (nearly) hole-free patches.
     steady = known & (fraction >= cfg.change_valid_fraction)
-    edge = jnp.where(known, edge_strength(raw_depth, view.grid, cfg.edge_relative), 0.0)
     offset = cfg.view_offsets[index]
     attention = frame.attention[offset : offset + view.num_patches].astype(jnp.float32)
     # Attention is a non-negative statistic; a corrupted value must not poison the μ + σ threshold.
@@ -241,8 +282,61 @@ def _primary_signals(cfg: DepthCacheConfig, state: CacheState, frame: Frame, tok
     excluded = bad | (robot if cfg.robot_split else jnp.zeros_like(robot))
     if cfg.use_restore and cfg.restore_scope == "moving":
         excluded = excluded | moving
-    signals = (attention, depth, known, steady, edge, moving, tokens, excluded, carrying)
+    signals = _Signals(
+        attention, depth, known, steady, raw_depth, moving, tokens, excluded, carrying
+    )
     return state, signals
+
+
+def _nonfinite_fill(tokens: tuple) -> tuple[tuple, tuple, jax.Array]:
+    """The non-finite check of every frame, and the replacement only on frames that need it.
+
+    `sanitize.sanitize_views` replaces every non-finite token by the mean of its view's finite
+    tokens: two passes over each view and a copy of it, every frame. Here the check (one
+    ``isfinite`` pass per view) runs every frame and the replacement value is computed under a
+    `branch.cond` on "any token non-finite". The step then reads the raw tokens and writes the
+    replacement into the non-finite tokens' output slots (`_replace_nonfinite`). This is exact: a
+    non-finite token never merges (it is split out of the primary's groups and excluded from the
+    wrist's matching), so it is alone in its output slot and in its matching slot, which no
+    matching reads (it is no region's member); every other slot's sum never sees it.
+
+    Returns:
+      ``(non-finite mask per view, count, fill per view)``: ``fill`` is, per view, the ``[D]``
+      float32 output token `sanitize_views` followed by `matching.reduce_views` gives a replaced
+      token (zeros on a frame without a non-finite token, where no slot reads it).
+    """
+    bad = tuple(nonfinite_tokens(view_tokens) for view_tokens in tokens)
+    count = jnp.asarray(sum(mask.sum() for mask in bad), jnp.int32)
+
+    def fills(views):
+        return tuple(_fill_value(v, mask) for v, mask in zip(views, bad, strict=True))
+
+    def no_fills(views):
+        return tuple(jnp.zeros(v.shape[1:], jnp.float32) for v in views)
+
+    return bad, count, branch.cond(count > 0, fills, no_fills, tuple(tokens))
+
+
+def _fill_value(tokens: Float[Array, "N D"], bad: Bool[Array, " N"]) -> Float[Array, " D"]:
+    """The output token of a replaced non-finite token: `sanitize.sanitize_tokens`' replacement
+    (the mean of the finite tokens, float32, cast to the tokens' dtype; its expression, given the
+    mask already computed, so no second ``isfinite`` pass and no full copy of the view), as
+    `matching.reduce_views` emits it (a group of one). tests/test_step_cost.py checks it against
+    `sanitize_tokens`."""
+    finite = jnp.where(bad[:, None], 0.0, tokens.astype(jnp.float32))
+    count = jnp.maximum((~bad).sum(), 1).astype(jnp.float32)
+    fill = jnp.nan_to_num(finite.sum(axis=0) / count, nan=0.0, posinf=0.0, neginf=0.0)
+    row = fill.astype(tokens.dtype)[None]
+    return group_tokens(row, jnp.zeros((1,), jnp.int32))[0][0]
+
+
+def _replace_nonfinite(reduced: Reduced, bad: tuple, fill: tuple) -> Reduced:
+    """Writes each view's replacement token into its non-finite tokens' slots (one fused select
+    with the output's own pass)."""
+    rows = [jnp.broadcast_to(f, (m.shape[0], f.shape[0])) for m, f in zip(bad, fill, strict=True)]
+    bad_slot = jnp.concatenate(bad)[:, None]
+    tokens = jnp.where(bad_slot, jnp.concatenate(rows).astype(reduced.tokens.dtype), reduced.tokens)
+    return reduced.replace(tokens=tokens)
 
 
 def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduced, CacheState]:
@@ -267,11 +361,11 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
     check_frame(cfg, frame)
     check_state(state_spec(cfg), state)
     index = cfg.primary_index
-    # Non-finite tokens: replaced, never merged, counted (see `depthcache_jax.sanitize`).
-    clean, bad, num_bad = sanitize_views(tuple(frame.tokens))
-    tokens = clean[index]
-    state, signals = _primary_signals(cfg, state, frame, tokens, bad[index])
-    excluded = signals[7]
+    # Non-finite tokens: never merged, replaced in the output, counted (`_nonfinite_fill`).
+    tokens = tuple(frame.tokens)
+    bad, num_bad, fill = _nonfinite_fill(tokens)
+    state, signals = _primary_signals(cfg, state, frame, tokens[index], bad[index])
+    excluded = signals.excluded
     state = branch.cond(
         state.phase == WARMUP,
         lambda s: _warmup_step(cfg, s, signals),
@@ -285,7 +379,7 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
             cfg, state.aux_mode, state.aux_gripper, frame.actions
         )
     assignments = []
-    for position, (spec, view_tokens) in enumerate(zip(cfg.views, clean, strict=True)):
+    for position, (spec, view_tokens) in enumerate(zip(cfg.views, tokens, strict=True)):
         identity = jnp.arange(spec.num_patches, dtype=jnp.int32)
         if position == index:
             # The carried topology keeps excluded patches in their groups (`sanitize.rejoin`);
@@ -295,7 +389,8 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
             assignments.append(aux_reduce(cfg, view_tokens, aux_mode, bad[position]))
         else:
             assignments.append(identity)
-    reduced = reduce_views(clean, tuple(assignments), num_nonfinite=num_bad)
+    reduced = reduce_views(tokens, tuple(assignments), num_nonfinite=num_bad)
+    reduced = _replace_nonfinite(reduced, bad, fill)
     state = state.replace(
         aux_mode=aux_mode,
         aux_gripper=aux_gripper,

@@ -22,9 +22,21 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from depthcache_jax import branch
 from depthcache_jax.segments import segment_count
 
 _NORM_EPS = 1e-6
+
+
+def _group_sizes(assignment: Int[Array, " P"]) -> Int[Array, " P"]:
+    """Members per slot: one small scatter-add on the CPU (the one-hot ``[P, P]`` count costs a
+    compare and two reductions there), the one-hot count elsewhere (no scatter kernel to launch).
+    Integer counts: the same on every platform."""
+    num = assignment.shape[0]
+    ones = lambda ids: jax.ops.segment_sum(jnp.ones_like(ids), ids, num).astype(jnp.int32)
+    return jax.lax.platform_dependent(
+        assignment, cpu=ones, default=lambda ids: segment_count(ids, num)
+    )
 
 
 def group_tokens(
@@ -38,7 +50,7 @@ def group_tokens(
     """
     num = tokens.shape[0]
     sums = jax.ops.segment_sum(tokens.astype(jnp.float32), assignment, num)
-    sizes = segment_count(assignment, num)
+    sizes = _group_sizes(assignment)
     means = sums / jnp.maximum(sizes, 1)[:, None].astype(jnp.float32)
     return means, sizes
 
@@ -48,6 +60,24 @@ def _rank_in_region(member: Bool[Array, " P"], region: Int[Array, " P"], num_slo
     onehot = (region[:, None] == jnp.arange(num_slots)[None, :]) & member[:, None]
     running = jnp.cumsum(onehot.astype(jnp.int32), axis=0) - 1
     return jnp.take_along_axis(running, jnp.clip(region, 0, num_slots - 1)[:, None], axis=1)[:, 0]
+
+
+def _first_max(scores: Float[Array, "A B"], best: Float[Array, " A"]) -> Int[Array, " A"]:
+    """``scores.argmax(axis=1)`` given ``best = scores.max(axis=1)``: the first index of each row's
+    maximum, or of its first NaN when it has one (as `jnp.argmax`; ``-0.0`` ties ``+0.0``).
+
+    XLA:CPU runs an argmax as a variadic (value, index) reduction that does not vectorise; an
+    equality test against the row maximum and one integer min-reduction do, at the same result.
+    A NaN is keyed below every maximum, so it wins wherever there is one, whatever ``best`` is
+    there (XLA:CPU's vectorised max does not always propagate NaN).
+    """
+    width = scores.shape[1]
+    index = jnp.arange(width, dtype=jnp.int32)
+    key = jnp.where(
+        jnp.isnan(scores), index, jnp.where(scores == best[:, None], index + width, 2 * width)
+    )
+    first = jnp.min(key, axis=1)
+    return jnp.where(first < width, first, first - width)
 
 
 def bipartite_round(
@@ -93,7 +123,7 @@ def bipartite_round(
     same = (source_region[:, None] == dest_region[None, :]) & (source_region >= 0)[:, None]
     scores = jnp.where(same, scores, -jnp.inf)
     best = scores.max(axis=1)
-    partner = scores.argmax(axis=1)
+    partner = _first_max(scores, best)
     eligible = jnp.isfinite(best)
 
     # Per region, the highest-similarity sources first: sort by (region, -similarity).
@@ -128,18 +158,30 @@ def merge_rounds(
     region too small, or more than its rounds allow), the shortfall is returned via ``merged`` and
     the caller's schedule asks again next frame.
 
+    A round runs only while some region still wants a merge (a `branch.cond` on a traced
+    predicate: skipped on the CPU at batch 1, selected elsewhere). This is exact: with nothing
+    wanted, `bipartite_round` chooses no source, so its destination is the identity and the
+    topology comes back unchanged. A steady frame (nothing scheduled) therefore matches nothing.
+
     Returns:
       ``(assignment [P], merged [S])``: the new topology and the merges actually made.
     """
     num = tokens.shape[0]
-    total = jnp.zeros_like(num_merges)
-    for _ in range(rounds):
+
+    def one_round(operands):
+        assignment, total = operands
         group, _ = group_tokens(tokens, assignment)
         is_token = assignment == jnp.arange(num)
         destination, merged = bipartite_round(group, is_token, region, num_merges - total)
-        assignment = destination[assignment]
-        total = total + merged
-    return assignment, total
+        return destination[assignment].astype(assignment.dtype), (total + merged).astype(
+            total.dtype
+        )
+
+    operands = (assignment, jnp.zeros_like(num_merges))
+    for _ in range(rounds):
+        wanted = (num_merges - operands[1] > 0).any()
+        operands = branch.cond(wanted, one_round, lambda operands: operands, operands)
+    return operands
 
 
 def reduce_views(
@@ -157,17 +199,23 @@ def reduce_views(
     from depthcache_jax.types import Reduced  # local: types imports nothing from here
 
     dtype = jnp.result_type(*[t.dtype for t in tokens])
-    means, sizes, globals_ = [], [], []
+    total = sum(view_tokens.shape[0] for view_tokens in tokens)
+    # One buffer for every view, each view's members scatter-added into its own slots in patch
+    # order: the same sums as a segment sum per view (`group_tokens`), bit for bit, without a
+    # zero buffer per view (XLA copies a shared one) or a concatenation pass.
+    sums = jnp.zeros((total, tokens[0].shape[1]), jnp.float32)
+    sizes, globals_ = [], []
     offset = 0
     for view_tokens, assignment in zip(tokens, assignments, strict=True):
-        mean, size = group_tokens(view_tokens, assignment)
-        means.append(mean)
-        sizes.append(size)
-        globals_.append(assignment + offset)
+        ids = assignment + offset
+        sums = sums.at[ids].add(view_tokens.astype(jnp.float32), mode="drop")
+        sizes.append(_group_sizes(assignment))
+        globals_.append(ids)
         offset += view_tokens.shape[0]
     sizes = jnp.concatenate(sizes)
     mask = sizes > 0
-    out = jnp.where(mask[:, None], jnp.concatenate(means), 0.0).astype(dtype)
+    # A slot that represents no token holds +0.0 (an empty sum divided by 1): zero, bit for bit.
+    out = (sums / jnp.maximum(sizes, 1)[:, None].astype(jnp.float32)).astype(dtype)
     return Reduced(
         tokens=out,
         mask=mask,

@@ -5,7 +5,13 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from depthcache_jax.matching import bipartite_round, group_tokens, merge_rounds, reduce_views
+from depthcache_jax.matching import (
+    _first_max,
+    bipartite_round,
+    group_tokens,
+    merge_rounds,
+    reduce_views,
+)
 
 
 def _reference_round(group, is_token, region, num_merges):
@@ -92,3 +98,40 @@ def test_reduce_views_offsets_and_dtype():
     assert reduced.positions.dtype == jnp.int32
     assert np.asarray(reduced.assignment).tolist() == [1, 1, 2, 3, 4, 4]
     assert int(reduced.num_tokens) == 4
+
+
+@given(st.integers(0, 2**31 - 1), st.integers(1, 9), st.integers(1, 9))
+def test_first_max_is_argmax_with_ties_nans_and_signed_zeros(seed, rows, cols):
+    """`_first_max` (the vectorised argmax `bipartite_round` uses) is `jnp.argmax`, bit for bit."""
+    rng = np.random.default_rng(seed)
+    values = np.array([-1.0, 0.0, -0.0, 0.5, 1.0, -np.inf, np.nan], np.float32)
+    scores = jnp.asarray(
+        rng.choice(values, size=(rows, cols), p=[0.2, 0.15, 0.15, 0.2, 0.15, 0.1, 0.05])
+    )
+    got = _first_max(scores, scores.max(axis=1))
+    np.testing.assert_array_equal(got, jnp.argmax(scores, axis=1))
+
+
+def test_merge_rounds_with_nothing_wanted_returns_its_input():
+    """A round with no merge wanted is skipped; the topology and the counts come back as given."""
+    rng = np.random.default_rng(3)
+    tokens = jnp.asarray(rng.normal(size=(16, 4)).astype(np.float32))
+    assignment = jnp.asarray([0, 0, 2, 2, 4, 5, 6, 6, 8, 9, 10, 11, 12, 13, 14, 15], jnp.int32)
+    region = jnp.asarray(rng.integers(-1, 2, size=16), jnp.int32)
+    for wanted in ([0, 0], [-1, 0]):
+        got, made = merge_rounds(tokens, assignment, region, jnp.asarray(wanted, jnp.int32), 2)
+        np.testing.assert_array_equal(got, assignment)
+        np.testing.assert_array_equal(made, [0, 0])
+
+
+def test_first_max_on_wide_rows_where_the_vectorised_max_drops_nans():
+    rng = np.random.default_rng(0)
+    scores = rng.normal(size=(6, 2048)).astype(np.float32)
+    scores[1, 5] = np.nan
+    scores[2, 2047] = np.nan
+    scores[3, 0] = np.inf
+    scores[4, 100:110] = scores[4].max() + 1  # ties: the first wins
+    scores[5] = -np.inf
+    scores = jnp.asarray(scores)
+    got = _first_max(scores, scores.max(axis=1))
+    np.testing.assert_array_equal(got, jnp.argmax(scores, axis=1))
