@@ -88,6 +88,13 @@ from depthcache_jax.cli import (  # noqa: E402
 )
 
 
+def rtc_settings(args) -> dict:
+    """The `LoopConfig` RTC fields of ``--rtc-beta`` / ``--rtc-schedule`` (``rtc`` mode only)."""
+    if args.latency_mode != "rtc":
+        return {}
+    return {"rtc_max_guidance_weight": args.rtc_beta, "rtc_schedule": args.rtc_schedule}
+
+
 @functools.cache
 def batched_rollout(cfg, mesh, chunk: int, per_env_task: bool = False):
     """``vmap(rollout)`` over keys in chunks, split over ``mesh``: jitted once per argument set.
@@ -447,6 +454,19 @@ def main(argv=None) -> dict:
         "its own policy time from each bench_latency JSON (rows name@TAG), e.g. "
         "cpu=a.json,h100=b.json",
     )
+    parser.add_argument(
+        "--rtc-beta",
+        type=float,
+        default=rollout.LoopConfig.rtc_max_guidance_weight,
+        help="with --latency-mode rtc: the guidance cap beta (default 5, the paper's; 0 = no "
+        "guidance, the chunk positions RTC executes alone)",
+    )
+    parser.add_argument(
+        "--rtc-schedule",
+        default=rollout.LoopConfig.rtc_schedule,
+        choices=("exp", "zeros"),
+        help="with --latency-mode rtc: the soft mask, exp (the paper's) or zeros (hard masking)",
+    )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
     try:
@@ -548,6 +568,7 @@ def main(argv=None) -> dict:
                     compressor.replace(**settings),
                     execute=args.execute,
                     latency_mode=args.latency_mode,
+                    **rtc_settings(args),
                 )
                 text = rollout.instruction_tokens(cfg)
                 same = distinct_delays([ms for _, ms in latencies[name]], task.control_dt)

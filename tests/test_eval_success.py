@@ -134,6 +134,26 @@ def test_latency_from_runs_each_distinct_wait_once_and_names_its_rows(ev, tmp_pa
         ev.main(["--model", "tiny", "--latency-from", paths[0], "--out", str(tmp_path)])
 
 
+def test_rtc_beta_and_schedule_reach_the_loop_config(ev, tmp_path, monkeypatch):
+    seen = []
+
+    def fake_latencies(cfg, params, text, seeds, seed, latency_ms, mesh, chunk):
+        seen.append((cfg.latency_mode, cfg.rtc_max_guidance_weight, cfg.rtc_schedule))
+        raise SystemExit(0)  # the config is all this test reads
+
+    monkeypatch.setattr(ev, "evaluate_latencies", fake_latencies)
+    base = ["--model", "tiny", "--task", "pick_place", "--compressors", "identity", "--seeds",
+            "2", "--max-steps", "10", "--out", str(tmp_path), "--latency-ms", "100"]  # fmt: skip
+    for extra in (
+        ["--latency-mode", "rtc", "--rtc-beta", "1.5", "--rtc-schedule", "zeros"],
+        ["--latency-mode", "rtc"],
+        ["--latency-mode", "sync", "--rtc-beta", "1.5"],  # ignored outside rtc
+    ):
+        with pytest.raises(SystemExit):
+            ev.main(base + extra)
+    assert seen == [("rtc", 1.5, "zeros"), ("rtc", 5.0, "exp"), ("sync", 5.0, "exp")]
+
+
 TIMING_KEYS = ("compile_s", "run_s", "episodes_per_s", "ms_per_call_per_env", "padding_envs")
 TIMING_KEYS += ("tasks_in_compile", "per_device_batch", "chunk")
 
