@@ -42,13 +42,17 @@ def test_a_reduced_sample_is_exactly_one_branch_at_its_retention():
     tokens = _tokens(2)
     frame = make_frame(CFG, np.random.default_rng(0)).replace(tokens=(tokens[:16], tokens[16:]))
     seen = set()
+    # One compile for the draw and one per branch, not one per seed (a lambda made in the loop
+    # would trace again every time).
+    draw = jax.jit(lambda t, k: reduce_sample(augment, t, k))
+    steps = [jax.jit(compressor.step) for compressor in augment.branches]
     for seed in range(12):
         key = jax.random.key(seed)
-        out, mask, positions = jax.jit(lambda t, k: reduce_sample(augment, t, k))(tokens, key)
+        out, mask, positions = draw(tokens, key)
         matches = []
         for index, compressor in enumerate(augment.branches):
             init = jax.random.key_data(jax.random.split(key, 3)[2])
-            reduced, _ = compressor.step(compressor.init(init), frame)
+            reduced, _ = steps[index](compressor.init(init), frame)
             if np.array_equal(np.asarray(reduced.mask), np.asarray(mask)) and np.allclose(
                 np.asarray(reduced.tokens), np.asarray(out), atol=1e-6
             ):
