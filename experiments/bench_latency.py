@@ -328,11 +328,11 @@ MODELS = ("pi05_libero", "policy_cpu", "tiny")
 SUFFIX = {"pi05_libero": "", "policy_cpu": "_policy_cpu", "tiny": "_small"}
 
 
-def load_policy(name: str, task: str, seed: int):
+def load_policy(name: str, task: str, seed: int, dtype: str = "bfloat16"):
     """``(model config, params, weights note, render (H, W))`` for ``--model``.
 
-    ``pi05_libero``: pi0.5-sized random weights in bf16 at 224² (latency does not depend on the
-    weights); ``tiny``: the tiny config in bf16 at 32² (CPU smoke); ``policy_cpu``: the shipped
+    ``pi05_libero``: pi0.5-sized random weights in ``dtype`` (bf16 by default) at 224² (latency
+    does not depend on the weights); ``tiny``: the tiny config in ``dtype`` at 32² (CPU smoke); ``policy_cpu``: the shipped
     trained checkpoint (`cli.resolve_loop`, as the main job loads it) in its fp32 at the
     resolution it was trained on, so the model can drive the loop itself.
     """
@@ -343,7 +343,7 @@ def load_policy(name: str, task: str, seed: int):
         )  # fmt: skip
         model, params, weights, _, base = resolve_loop(args)
         return model, params, weights, base.task.resolution
-    model = models.get_config(name).replace(dtype="bfloat16")
+    model = models.get_config(name).replace(dtype=dtype)
     params = jax.block_until_ready(models.random_params(model, jax.random.key(seed)))
     size = 32 if name == "tiny" else model.vision.image_size
     resolution = (size, size)
@@ -376,6 +376,18 @@ def main(argv=None):
         action="store_true",
         help="take the rows' calls in turn (a noisy CPU: drift falls on every row alike)",
     )
+    parser.add_argument(
+        "--dtype",
+        choices=("bfloat16", "float32"),
+        default="bfloat16",
+        help="the random weights' dtype (pi05_libero, tiny; policy_cpu keeps its fp32)",
+    )
+    parser.add_argument(
+        "--no-openpi",
+        action="store_true",
+        help="skip openpi's 3-camera reference row, so only the fast runtime's copy of the "
+        "weights stays in memory (pi0.5 on a 24 GiB CPU host)",
+    )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args(argv)
     started = time.perf_counter()
@@ -383,7 +395,7 @@ def main(argv=None):
     args.model = "tiny" if args.small else args.model
     if args.model == "tiny":
         args.calls = min(args.calls, 6)
-    model, params, weights, resolution = load_policy(args.model, args.task, args.seed)
+    model, params, weights, resolution = load_policy(args.model, args.task, args.seed, args.dtype)
     args.driver = args.driver or ("model" if weights.startswith("trained") else "expert")
     task = sim.make(args.task, resolution=resolution)
     # Lean layout: the two real cameras and only the prompt's valid tokens.
@@ -391,6 +403,9 @@ def main(argv=None):
     valid = int(np.asarray(rollout.instruction_tokens(probe)[1]).sum())
     lean = model.replace(cameras=model.cameras[:2], max_token_len=valid, runtime="fast")
     runtime_params = jax.block_until_ready(models.prepare_params(lean, params))
+    openpi = len(model.cameras) >= 3 and not args.no_openpi  # openpi's 3-camera layout
+    if not openpi:
+        del params  # only the openpi row reads the checkpoint's own tree
     openpi2 = lean.replace(
         max_token_len=model.max_token_len if args.model != "tiny" else 48, runtime="reference"
     )
@@ -425,7 +440,7 @@ def main(argv=None):
 
     names = [name for name in args.compressors.split(",") if name]
     plan = [("lean", lambda: fast_row("identity"))]
-    plan += [("openpi", openpi_row)] if len(model.cameras) >= 3 else []  # openpi's 3-camera layout
+    plan += [("openpi", openpi_row)] if openpi else []
     plan += [(name, functools.partial(fast_row, name)) for name in names]
     num_tokens = probe.num_tokens
     buckets = make_buckets(num_tokens)
