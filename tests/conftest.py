@@ -29,9 +29,11 @@ settings.register_profile("random", derandomize=False, max_examples=200, **_COMM
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
-@pytest.fixture(autouse=True)
+@pytest.fixture(autouse=True, scope="module")
 def _release_executables_near_the_mapping_limit():
     """A test worker compiles a few hundred programs, near the kernel's cap on mappings
-    (`depthcache_jax.mappings`): past half of it, JAX's caches are cleared after the test."""
+    (`depthcache_jax.mappings`): past half of it, JAX's caches are cleared after the module. Not
+    after each test: a module's tests may check that what its fixtures compiled is not compiled
+    again (tests/test_serve_e2e.py)."""
     yield
     mappings.release_if_near_limit(0.5)
