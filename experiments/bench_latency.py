@@ -332,9 +332,9 @@ def load_policy(name: str, task: str, seed: int, dtype: str = "bfloat16"):
     """``(model config, params, weights note, render (H, W))`` for ``--model``.
 
     ``pi05_libero``: pi0.5-sized random weights in ``dtype`` (bf16 by default) at 224² (latency
-    does not depend on the weights); ``tiny``: the tiny config in ``dtype`` at 32² (CPU smoke); ``policy_cpu``: the shipped
-    trained checkpoint (`cli.resolve_loop`, as the main job loads it) in its fp32 at the
-    resolution it was trained on, so the model can drive the loop itself.
+    does not depend on the weights); ``tiny``: the tiny config in ``dtype`` at 32² (CPU smoke);
+    ``policy_cpu``: the shipped trained checkpoint (`cli.resolve_loop`, as the main job loads
+    it) in its fp32 at the resolution it was trained on, so the model can drive the loop itself.
     """
     if name == "policy_cpu":
         args = argparse.Namespace(

@@ -86,6 +86,7 @@ from depthcache_jax.cli import (  # noqa: E402
     resolve_loop,
     shared_checkpoint,
 )
+from depthcache_jax.models import rtc  # noqa: E402
 
 
 def rtc_settings(args) -> dict:
@@ -464,7 +465,7 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--rtc-schedule",
         default=rollout.LoopConfig.rtc_schedule,
-        choices=("exp", "zeros"),
+        choices=rtc.SCHEDULES,
         help="with --latency-mode rtc: the soft mask, exp (the paper's) or zeros (hard masking)",
     )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
