@@ -2,6 +2,7 @@
 examples; ``random`` for local search), and the XLA:CPU flag MJX arms need."""
 
 import os
+import sys
 
 # Before any JAX computation: CPU only, and the XLA:CPU flag MJX's hinge chains need where the
 # installed jaxlib still has it (see depthcache_jax.xla_flags).
@@ -36,4 +37,8 @@ def _release_executables_near_the_mapping_limit():
     after each test: a module's tests may check that what its fixtures compiled is not compiled
     again (tests/test_serve_e2e.py)."""
     yield
-    mappings.release_if_near_limit(0.5)
+    if mappings.release_if_near_limit(0.5):
+        # A warmed policy cached across modules would now compile again on its first call.
+        helpers = sys.modules.get("serve_helpers")
+        if helpers is not None:
+            helpers.tiny_policy.cache_clear()
