@@ -53,11 +53,14 @@ from depthcache_jax.rollout import (
     StepRecord,
     act,
     advance,
+    call_delay,
     call_spec,
     execute_call,
     init_loop,
+    model_tokens,
     observe_frame,
     prompt_text,
+    rtc_guidance,
     sampling_key,
 )
 from depthcache_jax.types import Reduced
@@ -125,20 +128,33 @@ def compress(cfg: LoopConfig, compressor_state, frame):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
-def _act_compact(cfg: LoopConfig, params, text, reduced: Reduced, capacity: int, key):
+def _act_compact(cfg: LoopConfig, params, text, reduced: Reduced, capacity: int, key, guidance):
     TRACES[f"act_compact/{capacity}"] += 1
     actions, attention, kept, used = compact_call(
-        call_spec(cfg), params, text, reduced, capacity, key
+        call_spec(cfg), params, text, reduced, capacity, key, guidance
     )
     return actions[:, :SIM_ACTION_DIM], attention, kept, used
 
 
-def act_compact(cfg: LoopConfig, params, text, reduced: Reduced, capacity: int, key):
-    """`compact` into ``capacity`` slots, then the model call on them (`model_call.compact_call`).
+def act_compact(cfg: LoopConfig, params, text, reduced: Reduced, capacity: int, key, guidance=None):
+    """`compact` into ``capacity`` slots, then the model call on them (`model_call.compact_call`;
+    with ``guidance``, a `models.RTCGuidance`, the call samples with Real-Time Chunking).
 
     Returns `rollout.act`'s ``(chunk [H, 7], attention [N], kept [N], num_tokens)``.
     """
-    return _act_compact(_model_config(cfg), params, text, reduced, int(capacity), key)
+    return _act_compact(_model_config(cfg), params, text, reduced, int(capacity), key, guidance)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _rtc_plan(cfg: LoopConfig, loop: LoopState, mask, delay):
+    """RTC's ``d`` for this call (``delay``, or when None the loop's latency on the image tokens
+    the model will see on the compressor's ``mask``, `rollout.model_tokens`) and the guidance it
+    inpaints onto (`rollout.rtc_guidance`)."""
+    TRACES["rtc_plan"] += 1
+    if delay is None:
+        delay = call_delay(cfg, loop.clock, model_tokens(cfg, mask))
+    delay = jnp.asarray(delay, jnp.int32)
+    return delay, rtc_guidance(cfg, loop.chunk, loop.clock.cursor, delay)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -318,11 +334,19 @@ def deploy_step(
     buckets: Sequence[int],
     stats: DeployStats | None = None,
     measured_latency: bool = False,
+    rtc_delay: int | None = None,
 ) -> tuple[LoopState, StepRecord, dict]:
     """One model call of the deployment loop.
 
     With ``measured_latency`` (a ``cfg.latency_mode`` other than ``"off"``) the call's wait is its
     own policy time (module docstring); otherwise the loop's `latency.Latency` gives it.
+
+    In ``"rtc"`` the call samples with Real-Time Chunking, guided onto the previous chunk from the
+    robot's cursor with ``d`` frozen actions (`rollout.rtc_guidance`). ``d`` is needed before the
+    call: the loop's latency on the tokens the model will see, as in `rollout`; with
+    ``measured_latency``, ``rtc_delay`` (the wait a recent call measured, as a robot estimates it;
+    `run_deployment` passes the previous call's). The world then waits the call's measured time,
+    which may differ from the ``d`` the guidance froze.
 
     Returns:
       ``(next loop state, record, extras)``; ``extras`` holds this call's ``reduced``,
@@ -340,14 +364,17 @@ def deploy_step(
     read = time.perf_counter()
     bucket = select_bucket(count, buckets)
     prompt = _prompt(cfg.model, text, loop.env)
+    delay, guidance = None, None
+    if cfg.latency_mode == "rtc":
+        planned = rtc_delay if measured_latency else None
+        delay, guidance = _rtc_plan(cfg, loop, reduced.mask, planned)
     chunk, attention, kept, used = jax.block_until_ready(
-        act_compact(cfg, params, prompt, reduced, bucket, sampling_key(loop))
+        act_compact(cfg, params, prompt, reduced, bucket, sampling_key(loop), guidance)
     )
     acted = time.perf_counter()
     policy_ms = (acted - observed) * 1e3
     if BACKEND_COMPILES["count"] != compiles_before["count"]:
-        policy_ms = _policy_ms(cfg, params, prompt, loop, frame, buckets)
-    delay = None
+        policy_ms = _policy_ms(cfg, params, prompt, loop, frame, buckets, guidance)
     if measured_latency:
         delay = latency.steps_for_ms(policy_ms, cfg.task.control_dt)
     loop_next, record = jax.block_until_ready(
@@ -377,14 +404,17 @@ def deploy_step(
     return loop_next, record, extras
 
 
-def _policy_ms(cfg: LoopConfig, params, text, loop: LoopState, frame, buckets) -> float:
+def _policy_ms(
+    cfg: LoopConfig, params, text, loop: LoopState, frame, buckets, guidance=None
+) -> float:
     """The policy time of one call without compiles: compressor, count read, compact + model
     again on the same (now compiled) inputs (ms)."""
     start = time.perf_counter()
     reduced, _ = jax.block_until_ready(compress(cfg, loop.compressor, frame))
     count = int(jax.device_get(reduced.num_tokens))
+    capacity = select_bucket(count, buckets)
     jax.block_until_ready(
-        act_compact(cfg, params, text, reduced, select_bucket(count, buckets), sampling_key(loop))
+        act_compact(cfg, params, text, reduced, capacity, sampling_key(loop), guidance)
     )
     return _ms(start)
 
@@ -423,30 +453,25 @@ def run_deployment(
             f"run_deployment: the largest bucket {max(buckets)} is below N={cfg.num_tokens}; "
             "valid tokens could not fit"
         )
-    if cfg.latency_mode == "rtc":
-        # The deployment loop's model call takes no guidance yet (and a measured latency is
-        # known only after the call, too late for RTC's frozen actions): refuse, not run async.
-        raise ValueError(
-            "run_deployment: latency_mode 'rtc' runs in rollout (eval_success --latency-mode "
-            "rtc), not in the deployment loop yet; use 'sync' or 'async' here"
-        )
     before = collections.Counter(TRACES)
     stats = DeployStats()
     # Built by jit like every later state, so the first call's inputs are placed as the later
     # calls' are (an eagerly built state made the second call compile everything once more).
     if measured_latency and (lat is not None or cfg.latency_mode == "off"):
         raise ValueError(
-            "run_deployment: measured_latency needs a LoopConfig.latency_mode of 'sync' or "
-            f"'async' (got {cfg.latency_mode!r}) and no lat"
+            "run_deployment: measured_latency needs a LoopConfig.latency_mode of 'sync', "
+            f"'async' or 'rtc' (got {cfg.latency_mode!r}) and no lat"
         )
     loop = _init_loop(cfg, key, lat)
     records = []
     ended = 0
+    last_delay = None  # the previous call's measured wait: the next RTC call's estimate of d
     for index in range(cfg.num_calls if num_calls is None else num_calls):
         loop, record, extras = deploy_step(
-            cfg, params, text, loop, buckets, stats, measured_latency
+            cfg, params, text, loop, buckets, stats, measured_latency, last_delay
         )
         record = jax.device_get(record)
+        last_delay = int(record.delay)
         records.append(record)
         if on_call is not None:
             on_call(index, record, extras)

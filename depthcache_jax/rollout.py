@@ -73,7 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from depthcache_jax import compressors, latency, models, sim
+from depthcache_jax import compressors, latency, models, sim, smoothness
 from depthcache_jax.compressors import MODEL, Compressor
 from depthcache_jax.config import (
     AUXILIARY,
@@ -366,6 +366,7 @@ class ClockState:
       push_step: int32, the perturbation fired (``perturb`` only).
       grasp_step: int32, the pushed cube was first held after the push.
       success_step: int32, the task was first solved.
+      smooth: the episode's `smoothness.Smoothness` (the jerk of the executed commands so far).
     """
 
     latency: latency.Latency
@@ -373,6 +374,7 @@ class ClockState:
     push_step: jax.Array
     grasp_step: jax.Array
     success_step: jax.Array
+    smooth: smoothness.Smoothness
 
 
 def init_clock(cfg: LoopConfig, lat: latency.Latency | None = None) -> ClockState:
@@ -384,6 +386,7 @@ def init_clock(cfg: LoopConfig, lat: latency.Latency | None = None) -> ClockStat
         push_step=never,
         grasp_step=never,
         success_step=never,
+        smooth=smoothness.init(),
     )
 
 
@@ -436,6 +439,7 @@ class StepRecord:
       push_step, grasp_step, success_step: int32 the episode's event steps so far (`ClockState`).
       diagnostics: the compressor's `diagnostics.CallDiagnostics` for this call (stage by stage;
         None where the caller gave no `Reduced` to `advance`).
+      smooth: the episode's `smoothness.Smoothness` after this call (None: not recorded).
     """
 
     num_tokens: jax.Array
@@ -453,6 +457,7 @@ class StepRecord:
     grasp_step: jax.Array
     success_step: jax.Array
     diagnostics: Any = None
+    smooth: Any = None
 
 
 def _reinit_count(compressor_state) -> jax.Array:
@@ -626,10 +631,13 @@ def _track(cfg: LoopConfig, before, env, clock: ClockState) -> ClockState:
     return clock.replace(push_step=push, grasp_step=grasp, success_step=success)
 
 
-def _control(cfg: LoopConfig, env, clock: ClockState, action):
-    """One control step: ``(env, solved after it, clock with its events)``."""
+def _control(cfg: LoopConfig, env, clock: ClockState, action, boundary=False):
+    """One control step: ``(env, solved after it, clock with its events)``; ``boundary``: the
+    step executes the first action of a call's new chunk (`smoothness.update`)."""
     nxt = cfg.task.step(env, action)
-    return nxt, cfg.task.success(nxt), _track(cfg, env, nxt, clock)
+    clock = _track(cfg, env, nxt, clock)
+    smooth = smoothness.update(clock.smooth, action, boundary, cfg.task.control_dt)
+    return nxt, cfg.task.success(nxt), clock.replace(smooth=smooth)
 
 
 def execute_chunk(cfg: LoopConfig, env, chunk, clock: ClockState | None = None):
@@ -638,12 +646,14 @@ def execute_chunk(cfg: LoopConfig, env, chunk, clock: ClockState | None = None):
     track = clock is not None
     clock = init_clock(cfg) if clock is None else clock
 
-    def one(carry, action):
+    def one(carry, step):
         state, events = carry
-        state, solved, events = _control(cfg, state, events, action)
+        action, first = step
+        state, solved, events = _control(cfg, state, events, action, first)
         return (state, events), solved
 
-    (env, clock), solved = jax.lax.scan(one, (env, clock), chunk[: cfg.execute])
+    first = jnp.arange(cfg.execute) == 0  # the chunk's first action: a boundary
+    (env, clock), solved = jax.lax.scan(one, (env, clock), (chunk[: cfg.execute], first))
     return (env, solved.any(), clock) if track else (env, solved.any())
 
 
@@ -676,9 +686,9 @@ def fresh_actions(cfg: LoopConfig, chunk, delay) -> jax.Array:
     return jnp.where((index < horizon)[:, None], picked, _hold()[None])
 
 
-def _control_loop(cfg: LoopConfig, env, clock: ClockState, first, stop, action_at):
+def _control_loop(cfg: LoopConfig, env, clock: ClockState, first, stop, action_at, boundary=-1):
     """Control steps ``i = first .. stop − 1`` applying ``action_at(i)``:
-    ``(env, solved at any of them, clock)``.
+    ``(env, solved at any of them, clock)``; step ``boundary`` (none: -1) starts a new chunk.
 
     A while loop, not a scan over a fixed capacity: a call pays only for its own steps (under
     vmap, for the batch's largest), and ``first >= stop`` leaves the state untouched bit for bit.
@@ -689,7 +699,7 @@ def _control_loop(cfg: LoopConfig, env, clock: ClockState, first, stop, action_a
 
     def one(carry):
         step, state, solved, events = carry
-        state, now, events = _control(cfg, state, events, action_at(step))
+        state, now, events = _control(cfg, state, events, action_at(step), step == boundary)
         return step + 1, state, solved | now, events
 
     start = (jnp.asarray(first, jnp.int32), env, jnp.zeros((), bool), clock)
@@ -737,7 +747,9 @@ def execute_call(
         # max(execute, offset), where the robot then stands.
         offset = jnp.where(queued, delay, 0)
         fresh = fresh_actions(cfg, chunk, delay)
-        env, solved, clock = _control_loop(cfg, env, clock, offset, cfg.execute, fresh.__getitem__)
+        env, solved, clock = _control_loop(
+            cfg, env, clock, offset, cfg.execute, fresh.__getitem__, boundary=offset
+        )
         cursor = jnp.minimum(jnp.maximum(offset, cfg.execute), horizon).astype(jnp.int32)
         return env, waited | solved, clock.replace(cursor=cursor), delay
     env, solved, clock = execute_chunk(cfg, env, fresh_actions(cfg, chunk, delay), clock)
@@ -803,6 +815,7 @@ def advance(
         diagnostics=None
         if reduced is None
         else diagnose(cfg.compressor.config, loop.compressor, compressor_state, reduced),
+        smooth=clock.smooth,
     )
     nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, current)
     return nxt, record
@@ -906,11 +919,13 @@ def episode_stats(records: StepRecord, control_dt: float) -> dict[str, np.ndarra
       records), ``calls``, ``sim_s`` (simulated seconds the episode ran), ``completion_s``
       (seconds to the first success; NaN if none), ``push_s`` (seconds at the push; NaN if none),
       ``recovery_s`` (seconds from the push to the first grasp of the pushed cube after it; NaN
-      without a push or a grasp) and ``mean_delay`` (control steps waited per call).
+      without a push or a grasp), ``mean_delay`` (control steps waited per call), and the
+      jerk of the executed commands (`smoothness`; NaN where the records carry none):
+      ``mean_jerk`` over every step and ``boundary_jerk`` at the chunk boundaries (m/s³).
     """
     rec = jax.tree.map(np.asarray, records)
     rows = {k: [] for k in ("success", "done", "calls", "sim_s", "completion_s", "push_s")}
-    rows |= {"recovery_s": [], "mean_delay": []}
+    rows |= {"recovery_s": [], "mean_delay": [], "mean_jerk": [], "boundary_jerk": []}
 
     def seconds(step):
         return float(step) * control_dt if step >= 0 else float("nan")
@@ -927,4 +942,9 @@ def episode_stats(records: StepRecord, control_dt: float) -> dict[str, np.ndarra
         rows["push_s"].append(seconds(push))
         rows["recovery_s"].append(seconds(grasp - push) if push >= 0 and grasp >= 0 else np.nan)
         rows["mean_delay"].append(float(rec.delay[where].mean()))
+        smooth = None if rec.smooth is None else jax.tree.map(lambda x, i=last: x[i], rec.smooth)
+        rows["mean_jerk"].append(np.nan if smooth is None else float(smoothness.mean_jerk(smooth)))
+        rows["boundary_jerk"].append(
+            np.nan if smooth is None else float(smoothness.boundary_jerk(smooth))
+        )
     return {k: np.asarray(v) for k, v in rows.items()}

@@ -363,7 +363,9 @@ def stage_row(name: str, stages: dict | None) -> str:
 def sim_time(records, control_dt: float) -> dict:
     """Episode 0 of each environment in simulated seconds (`rollout.episode_stats`): completion
     time of the successful ones and push → grasp recovery time (median, p90; NaN when none), and
-    the control steps waited per model call. None where no seed has the event."""
+    the control steps waited per model call, and the jerk of the executed commands over every step
+    and at the chunk boundaries (mean over seeds, m/s³; `depthcache_jax.smoothness`). None where
+    no seed has the event."""
     seeds = int(records.episode.shape[0])
     firsts = [
         rollout.episode_stats(jax.tree.map(lambda x, i=i: x[i], records), control_dt)
@@ -387,7 +389,16 @@ def sim_time(records, control_dt: float) -> dict:
         "completion_s_all": [None if not np.isfinite(c) else float(c) for c in completion],
         "recovery_s_all": [None if not np.isfinite(c) else float(c) for c in recovery],
         "delay_steps_mean": float(np.mean([e["mean_delay"][0] for e in firsts])),
+        "jerk_mean": _finite_mean([e["mean_jerk"][0] for e in firsts]),
+        "boundary_jerk_mean": _finite_mean([e["boundary_jerk"][0] for e in firsts]),
     }
+
+
+def _finite_mean(values) -> float | None:
+    """The mean of the finite ``values``; None when there are none."""
+    values = np.asarray(values, float)
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if values.size else None
 
 
 def main(argv=None) -> dict:
@@ -704,6 +715,12 @@ def _seconds(value) -> str:
     return "–" if value is None else f"{value:.2f}"
 
 
+def _jerk(row: dict) -> str:
+    """The jerk cell: boundary and every-step means (older records have neither)."""
+    cells = [row.get(k) for k in ("boundary_jerk_mean", "jerk_mean")]
+    return ", ".join("–" if c is None else f"{c:.1f}" for c in cells)
+
+
 def write_task(args, argv, task, model, note, overrides, results: dict, mesh, num_tokens) -> dict:
     """``eval_success_<task>_<device>[_x<N>].{json,md}`` for one task; returns its record."""
     device = jax.devices()[0]
@@ -739,6 +756,8 @@ def write_task(args, argv, task, model, note, overrides, results: dict, mesh, nu
         "",
         "Success over episode 0 of every seed, with its 95 % Wilson interval; re-inits: eq. (4) "
         "firings per episode; chunk Δ: mean |a| change between consecutive chunks' overlap; "
+        "jerk: mean ‖jerk‖ of the executed commands at the chunk boundaries, and over every step "
+        "(m/s³, `depthcache_jax.smoothness`); "
         "completion: simulated seconds to success (successful seeds), recovery: simulated seconds "
         "from the push to the grasp (perturb); `name@X ms`: the world kept going X ms per model "
         f"call ({args.latency_mode}; docs/latency.md), `name@TAG (X ms)`: the compressor's own "
@@ -747,9 +766,9 @@ def write_task(args, argv, task, model, note, overrides, results: dict, mesh, nu
         "Compile and run times marked * are one call shared by several tasks (--tasks).",
         "",
         "| compressor | settings | success | 95 % CI | tokens/call | ρ | re-inits/ep | chunk Δ | "
-        "completion s (median, p90) | recovery s (median) | compile s | run s | episodes/s | "
-        "ms/call/env |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "jerk (boundary, all) | completion s (median, p90) | recovery s (median) | compile s | "
+        "run s | episodes/s | ms/call/env |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
         settings = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "default"
@@ -759,7 +778,7 @@ def write_task(args, argv, task, model, note, overrides, results: dict, mesh, nu
             f"| {name} | {settings} | {r['successes']}/{r['seeds']} ({r['success_rate']:.2f}) | "
             f"[{low:.2f}, {high:.2f}] | {r['tokens_per_call_mean']:.1f} | "
             f"{r['retention_rho']:.3f} | {r['reinits_per_episode']:.2f} | "
-            f"{r['chunk_change']:.3f} | {_seconds(r['completion_s_median'])}, "
+            f"{r['chunk_change']:.3f} | {_jerk(r)} | {_seconds(r['completion_s_median'])}, "
             f"{_seconds(r['completion_s_p90'])} | {_seconds(r['recovery_s_median'])} | "
             f"{r['compile_s']:.1f}{shared} | {r['run_s']:.1f}{shared} | "
             f"{r['episodes_per_s']:.2f} | {r['ms_per_call_per_env']:.2f} |"

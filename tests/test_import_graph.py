@@ -53,8 +53,9 @@ PACKAGE_LAYERS: list[tuple[tuple[str, ...], ...]] = [
     # the VLA and the simulator: independent of each other
     (("models",), ("sim",)),
     # the one compact → model → attention path that the loop, the deployment loop and the
-    # server share, beside the compressors (neither reads the other)
-    (("compressors",), ("model_call",)),
+    # server share, beside the compressors (neither reads the other), and the jerk of the
+    # executed commands (it reads the sim's action scale)
+    (("compressors",), ("model_call",), ("smoothness",)),
     (("rollout", "token_augment"),),
     (("deploy",), ("training",)),
     (("serve",),),

@@ -19,7 +19,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from depthcache_jax import latency, models, sim  # noqa: E402
+from depthcache_jax import latency, models, sim, smoothness  # noqa: E402
 from depthcache_jax.models import rtc  # noqa: E402
 from depthcache_jax.models.config import tiny_config  # noqa: E402
 from depthcache_jax.rollout import (  # noqa: E402
@@ -237,6 +237,23 @@ def test_execute_call_applies_the_wait_then_the_chunk(
     np.testing.assert_allclose(env.data.ctrl, reference.data.ctrl, atol=1e-6)
     # The cursor: where the robot stands in this call's chunk.
     assert int(clock.cursor) == after
+    # The jerk of the executed commands, written out over the same sequence: velocities
+    # a[0:3] · POS_SCALE / dt (a hold is no motion), their second difference / dt²; the first
+    # action of the new chunk is the call's boundary.
+    dt = cfg.task.control_dt
+    sources = {"p": np.asarray(previous), "c": np.asarray(chunk)}
+    executed = [np.full(7, np.nan) if w == "h" else sources[w[0]][w[1]] for w in expected]
+    v = np.nan_to_num(np.clip(np.stack(executed).astype(np.float64), -1, 1))[:, :3]
+    v = v * sim.controller.POS_SCALE / dt
+    jerk = np.linalg.norm(v[2:] - 2 * v[1:-1] + v[:-2], axis=1) / dt**2
+    fresh = [i for i, w in enumerate(expected) if w != "h" and w[0] == "c"]
+    smooth = clock.smooth
+    assert int(smooth.jerk_steps) == len(expected) - 2
+    np.testing.assert_allclose(float(smooth.jerk_sum), jerk.sum(), rtol=1e-5, atol=1e-3)
+    at = [jerk[i - 2] for i in fresh[:1] if i >= 2]
+    assert int(smooth.boundaries) == len(at)
+    np.testing.assert_allclose(float(smooth.boundary_sum), sum(at), rtol=1e-5, atol=1e-3)
+    assert not fresh or fresh[0] < 2 or sum(at) > 1.0  # a switch of chunks is a real jerk
 
 
 def test_the_push_is_timed_by_the_world(configs, step_fn, start_env):
@@ -433,6 +450,28 @@ def test_rtc_inpaints_the_actions_executed_while_waiting(delayed):
     assert gaps["rtc_zeros"] < 0.5 * gaps["async"], gaps
 
 
+def test_the_deployment_loop_runs_rtc_as_the_rollout_does(configs, inputs, delayed):
+    """`deploy.run_deployment` in "rtc" (compacted tokens, Python over calls) waits, guides and
+    executes as `rollout` does: the same d, steps and (up to the two programs' rounding) chunks,
+    so the frozen actions follow the previous chunk there too."""
+    from depthcache_jax import deploy
+
+    params, text, keys = inputs
+    records, stats = deploy.run_deployment(
+        configs["rtc"], params, text, keys[1], num_calls=CALLS, lat=latency.fixed_steps(SLOW)
+    )
+    deployed = jax.tree.map(lambda *xs: np.stack(xs), *records)
+    want = _env(delayed["rtc"][1], 1)
+    np.testing.assert_array_equal(deployed.delay, SLOW)
+    np.testing.assert_array_equal(deployed.sim_step, want.sim_step)
+    np.testing.assert_allclose(deployed.actions, want.actions, atol=1e-4)
+    assert _frozen_gap(deployed) < 0.5 * _frozen_gap(_env(delayed["async"][1], 1))
+    np.testing.assert_allclose(
+        deployed.smooth.boundary_sum, want.smooth.boundary_sum, rtol=1e-3, atol=1e-2
+    )
+    assert stats.traces["rtc_plan"] == 1  # one compile for every call
+
+
 def test_async_and_sync_differ_in_what_the_robot_does(delayed):
     (sync_state, sync), (async_state, asynchronous) = (
         (_env(delayed[mode][0], 1), _env(delayed[mode][1], 1)) for mode in ("sync", "async")
@@ -465,7 +504,23 @@ def test_episode_stats_in_simulated_seconds():
         grasp_step=np.array([never, never, 18, never, never]),
         success_step=np.array([never, never, 20, never, never]),
     )
+    nothing = episode_stats(records, 0.05)  # records without smoothness: NaN, not an error
+    assert np.isnan(nothing["mean_jerk"]).all() and np.isnan(nothing["boundary_jerk"]).all()
+    # The episode's running sums: its last record's are the episode's (episode 1 has no
+    # boundary with two steps before it).
+    records = records.replace(
+        smooth=smoothness.Smoothness(
+            recent=np.zeros((5, 2, 3), np.float32),
+            seen=np.full(5, 2, np.int32),
+            jerk_sum=np.array([1.0, 3.0, 12.0, 2.0, 4.0], np.float32),
+            jerk_steps=np.array([2, 5, 8, 1, 4], np.int32),
+            boundary_sum=np.array([0.0, 2.0, 6.0, 0.0, 0.0], np.float32),
+            boundaries=np.array([0, 1, 2, 0, 0], np.int32),
+        )
+    )
     stats = episode_stats(records, 0.05)
+    np.testing.assert_allclose(stats["mean_jerk"], [12 / 8, 4 / 4])
+    np.testing.assert_allclose(stats["boundary_jerk"], [6 / 2, np.nan])
     np.testing.assert_array_equal(stats["success"], [True, False])
     np.testing.assert_array_equal(stats["calls"], [3, 2])
     np.testing.assert_allclose(stats["sim_s"], [1.05, 0.8])

@@ -181,9 +181,9 @@ def test_the_deployment_loop_calls_the_model_with_each_calls_state(state_loop, m
     seen = []
     act_compact = deploy.act_compact
 
-    def recording(cfg_, params_, prompt, reduced, capacity, key):
+    def recording(cfg_, params_, prompt, reduced, capacity, key, guidance=None):
         seen.append(np.asarray(prompt[0]))
-        return act_compact(cfg_, params_, prompt, reduced, capacity, key)
+        return act_compact(cfg_, params_, prompt, reduced, capacity, key, guidance)
 
     monkeypatch.setattr(deploy, "act_compact", recording)
     loop = deploy._init_loop(cfg, jax.random.key(4))

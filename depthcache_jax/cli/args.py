@@ -110,9 +110,10 @@ def _add_episode_flags(loop) -> None:
     loop.add_argument(
         "--latency-mode",
         default="sync",
-        choices=("sync", "async"),
-        help="while waiting the robot holds still (sync, openpi's LIBERO runner) or keeps "
-        "executing the previous chunk (async, as deployed robots)",
+        choices=("sync", "async", "rtc"),
+        help="while waiting the robot holds still (sync, openpi's LIBERO runner), keeps "
+        "executing the previous chunk (async, as deployed robots), or does so while the new "
+        "chunk is inpainted onto it (rtc: Real-Time Chunking, docs/rtc.md)",
     )
 
 

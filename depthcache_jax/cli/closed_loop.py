@@ -89,7 +89,11 @@ def _print_latency(args, wait, base) -> None:
     what = "each call's measured policy time" if wait == "measured" else f"{wait:g} ms a call"
     print(
         f"latency: the world keeps going for {what} ({args.latency_mode}: the robot "
-        + ("holds still" if args.latency_mode == "sync" else "executes the previous chunk")
+        + {
+            "sync": "holds still",
+            "async": "executes the previous chunk",
+            "rtc": "executes the previous chunk, and the new one is inpainted onto it",
+        }[args.latency_mode]
         + f" meanwhile), at {1e3 * base.task.control_dt:g} ms a control step"
     )
 
