@@ -3,10 +3,17 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from depthcache_jax.sanitize import rejoin, sanitize_tokens, sanitize_views, split_out
+from depthcache_jax.sanitize import (
+    nonfinite_tokens,
+    rejoin,
+    sanitize_tokens,
+    sanitize_views,
+    split_out,
+)
 
 P = 12
 
@@ -71,3 +78,19 @@ def test_rejoin_follows_the_group_where_it_merged():
     np.testing.assert_array_equal(rejoin(assignment, merged, excluded, new_rep), [3, 3, 3, 3])
     # Without that merge, patch 1 is the group's representative again.
     np.testing.assert_array_equal(rejoin(assignment, split, excluded, new_rep), [1, 1, 3, 3])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_nonfinite_tokens_is_numpys_isfinite_per_row(dtype):
+    """Against NumPy's elementwise test: NaN or ±inf anywhere in a row flags it; the largest
+    finite values and subnormals do not."""
+    rng = np.random.default_rng(0)
+    tokens = rng.normal(size=(64, 16)).astype(np.float32)
+    specials = [np.nan, np.inf, -np.inf, 3.0e38, -3.0e38, 1e-40]
+    for row in range(0, 64, 3):
+        tokens[row, rng.integers(16)] = specials[(row // 3) % len(specials)]
+    x = jnp.asarray(tokens, dtype)
+    want = ~np.isfinite(np.asarray(x, np.float32)).all(axis=-1)
+    got = np.asarray(jax.jit(nonfinite_tokens)(x))
+    np.testing.assert_array_equal(got, want)
+    assert want.sum() == 12  # of rows 0, 3, ... 63 (22), those given NaN or ±inf
