@@ -47,7 +47,7 @@ import numpy as np
 from common import ROOT, run_record
 from profile_step import LAYOUTS, classify, frame_kinds, layout_config
 
-from depthcache_jax import init, step
+from depthcache_jax import compressors, init, step
 from depthcache_jax.synthetic import make_episode
 
 #: Issue 36's CPU targets and issue 11's GPU targets (ms per frame at batch 1; µs per robot).
@@ -89,23 +89,29 @@ def _timed(fn, *args):
 
 
 def bench_episode(cfg, frames, steps: dict, reps: int) -> list[dict]:
-    """Batch 1 over the episode, the step functions in turn; one row per frame."""
+    """Batch 1 over the episode, the step functions in turn; one row per frame. Each rep also
+    times the identity compressor's step on the same frame (``identity_ms``): what any step that
+    takes this `Frame` and returns a `Reduced` of every token costs, the floor of a steady frame."""
     first = jax.tree.map(lambda leaf: leaf[0], frames)
     compiled = {
         name: jax.jit(lambda s, f, fn=fn: fn(cfg, s, f)).lower(init(cfg), first).compile()
         for name, fn in steps.items()
     }
+    identity = compressors.get("identity", views=cfg.views)
+    floor_state = identity.init()
+    floor = jax.jit(identity.step).lower(floor_state, first).compile()
     states = dict.fromkeys(steps, init(cfg))
     rows = []
     for t in range(jax.tree.leaves(frames)[0].shape[0]):
         frame = jax.block_until_ready(jax.tree.map(lambda leaf, t=t: leaf[t], frames))
-        millis = {name: [] for name in steps}
+        millis = {name: [] for name in [*steps, "identity"]}
         outs = {}
         for rep in range(reps):
             order = list(steps) if (t + rep) % 2 == 0 else list(steps)[::-1]
             for name in order:
                 ms, outs[name] = _timed(compiled[name], states[name], frame)
                 millis[name].append(ms)
+            millis["identity"].append(_timed(floor, floor_state, frame)[0])
         row = {"t": t, "kind": classify(states["new"], outs["new"][1])}
         row.update({f"{name}_ms": float(np.median(v)) for name, v in millis.items()})
         if "old" in outs:
@@ -172,7 +178,7 @@ def run_layout(name: str, steps: dict, args) -> dict:
     frames = jax.block_until_ready(make_episode(cfg, jax.random.key(args.seed), args.steps))
     start = time.perf_counter()
     rows = bench_episode(cfg, frames, steps, args.reps)
-    summary = summarize(rows, list(steps))
+    summary = summarize(rows, [*steps, "identity"])
     print(f"[{name}] batch 1 ({time.perf_counter() - start:.0f} s):", flush=True)
     for group, entry in summary.items():
         cells = ", ".join(f"{n} {_fmt(entry[f'{n}_ms'])} ms" for n in steps)
@@ -250,6 +256,9 @@ def _verdict(value, target) -> str:
 
 def _layout_markdown(layout: dict, names, platform: str) -> list[str]:
     summary = layout["batch1"]["summary"]
+    floor = "identity_ms" in summary["episode"]  # the identity step, timed beside (older files)
+    ones = [*names, "identity"] if floor else list(names)
+    head1 = " | ".join(f"{n} ms" for n in ones)
     head = " | ".join(f"{n} ms" for n in names)
     ratio = "old / new |" if "old" in names else ""
     lines = [
@@ -264,10 +273,16 @@ def _layout_markdown(layout: dict, names, platform: str) -> list[str]:
         + ".",
         "",
         "Batch 1, median ms per frame (each frame: the median of its reps), "
-        f"old and new bit-identical on every frame: {layout['old_new_bit_identical']}.",
+        f"old and new bit-identical on every frame: {layout['old_new_bit_identical']}."
+        + (
+            " identity ms: the identity compressor's step on the same frames, timed in the same "
+            "reps (the cost of taking the Frame and returning every token: a steady frame's floor)."
+            if floor
+            else ""
+        ),
         "",
-        f"| frames | count | {head} | {ratio} target |",
-        "|---|---|" + "---|" * len(names) + ("---|" if ratio else "") + "---|",
+        f"| frames | count | {head1} | {ratio} target |",
+        "|---|---|" + "---|" * len(ones) + ("---|" if ratio else "") + "---|",
     ]
     targets = {
         ("preset", "steady"): TARGETS["cpu_steady_ms_preset"],
@@ -275,7 +290,7 @@ def _layout_markdown(layout: dict, names, platform: str) -> list[str]:
         ("pi05", "steady"): TARGETS["cpu_steady_ms_pi05"],
     }
     for group, entry in summary.items():
-        cells = [_fmt(entry[f"{n}_ms"]) for n in names]
+        cells = [_fmt(entry[f"{n}_ms"]) for n in ones]
         if ratio:
             old, new = entry.get("old_ms"), entry.get("new_ms")
             cells.append(f"{old / new:.2f}×" if old and new else "-")
