@@ -567,6 +567,7 @@ def test_main_job_runs_the_loop_with_a_latency(tmp_path, capsys):
     assert "latency: the world keeps going for 120 ms a call (sync" in printed
     for column in ("wait steps/call", "calls/episode", "sim s/episode", "recovery s"):
         assert column in printed, column
+    assert "boundary jerk m/s³" in printed
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["latency"] == 120.0 and summary["latency_mode"] == "sync"
     sim_summary = summary["compressors"]["identity"]["sim"]
@@ -575,3 +576,6 @@ def test_main_job_runs_the_loop_with_a_latency(tmp_path, capsys):
     # at 3 + 5 steps a call it ends after 3 calls, at 24 steps (1.2 s).
     assert summary["compressors"]["identity"]["calls"] == 3
     assert sim_summary["episode_s"] == [1.2]
+    # Every call starts its chunk after a 3-step hold: each boundary is a jump from standing still.
+    (jerk,) = sim_summary["boundary_jerk"]
+    assert jerk is not None and jerk > 0

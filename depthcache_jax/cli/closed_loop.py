@@ -250,7 +250,8 @@ def _stage_summary(records, cfg, episodes: int) -> dict:
 
 def _sim_summary(records, cfg, wait) -> dict:
     """The episodes in simulated time (`rollout.episode_stats`): the latency waited per call, the
-    seconds to success and, on ``perturb``, from the push to the grasp (NaN → None)."""
+    seconds to success, on ``perturb`` from the push to the grasp, and the jerk of the executed
+    commands at the chunk boundaries (m/s³, `depthcache_jax.smoothness`) (NaN → None)."""
     import jax
 
     from depthcache_jax import rollout
@@ -272,6 +273,7 @@ def _sim_summary(records, cfg, wait) -> dict:
         "recovery_s": clean(stats["recovery_s"]),
         "completion_s_median": float(np.median(completion)) if completion.size else None,
         "recovery_s_median": float(np.median(recovery)) if recovery.size else None,
+        "boundary_jerk": clean(stats["boundary_jerk"]),
     }
 
 

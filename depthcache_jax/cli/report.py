@@ -143,7 +143,14 @@ def loop_row(name: str, summary: dict) -> dict:
         "calls": f"{summary['sim']['calls_per_episode'] or float('nan'):.1f}",
         "episode_s": _seconds(np.mean(summary["sim"]["episode_s"] or [np.nan])),
         "recovery": _seconds(summary["sim"]["recovery_s_median"]),
+        "jerk": _jerk(summary["sim"].get("boundary_jerk")),
     }
+
+
+def _jerk(values) -> str:
+    """The mean boundary jerk over the episodes that have one ("-": none)."""
+    finite = [v for v in values or [] if v is not None]
+    return f"{np.mean(finite):.1f}" if finite else "-"
 
 
 def _stage_cells(stages: dict | None) -> dict:
@@ -165,12 +172,13 @@ def failed_row(name: str) -> dict:
 
 
 def print_loop_table(rows: Sequence[dict], wait, perturb: bool) -> None:
-    """The closed loop's table; with a latency (``wait`` not None) also wait steps, calls and
-    simulated seconds per episode, and on a perturbed task the recovery time."""
+    """The closed loop's table; with a latency (``wait`` not None) also wait steps, calls,
+    simulated seconds and the chunk-boundary jerk per episode, and on a perturbed task the
+    recovery time."""
     latency_columns = []
     if wait is not None:
         latency_columns = [("wait", "wait steps/call"), ("calls", "calls/episode")]
-        latency_columns += [("episode_s", "sim s/episode")]
+        latency_columns += [("episode_s", "sim s/episode"), ("jerk", "boundary jerk m/s³")]
         latency_columns += [("recovery", "recovery s")] if perturb else []
     print(format_table(rows, [*LOOP_COLUMNS, *latency_columns]))
 
