@@ -232,6 +232,11 @@ def evaluate_latencies(
         part = jax.tree.map(lambda x, i=index: x[i * seeds : (i + 1) * seeds], records)
         out[ms] = summarize(cfg, part, timing, mesh, cfg.calls_per_episode, rows=rows)
         out[ms] |= {"latency_ms": ms, "latency_mode": cfg.latency_mode}
+        if cfg.latency_mode == "rtc":  # which RTC: the plots and tables tell the variants apart
+            out[ms] |= {
+                "rtc_max_guidance_weight": cfg.rtc_max_guidance_weight,
+                "rtc_schedule": cfg.rtc_schedule,
+            }
     return out
 
 

@@ -49,8 +49,21 @@ def sweep_points(results: list[dict]) -> dict[tuple[str, str], list[tuple[float,
             point = (r["latency_ms"], r["success_rate"], np.nan if median is None else median)
             settings = ", ".join(f"{k}={v}" for k, v in (r.get("overrides") or {}).items())
             label = name.split("@")[0] + (f" ({settings})" if settings else "")
-            lines.setdefault((label, r["latency_mode"]), []).append(point)
+            lines.setdefault((label, _mode(result, r)), []).append(point)
     return {key: sorted(points) for key, points in lines.items()}
+
+
+def _mode(result: dict, row: dict) -> str:
+    """The row's latency mode; ``rtc β=X`` for RTC with its guidance cap (from the row, or from
+    the run's ``--rtc-beta`` in files written before rows recorded it; 5 is the default)."""
+    mode = row["latency_mode"]
+    if mode != "rtc":
+        return mode
+    beta = row.get("rtc_max_guidance_weight")
+    if beta is None:
+        words = result.get("command", "").split()
+        beta = float(words[words.index("--rtc-beta") + 1]) if "--rtc-beta" in words else 5.0
+    return f"rtc β={beta:g}"
 
 
 def plot_times(result: dict, path: pathlib.Path) -> None:
@@ -85,7 +98,7 @@ def plot_sweep(results: list[dict], path: pathlib.Path) -> None:
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
     for (name, mode), points in sorted(sweep_points(results).items()):
         ms, success, median = zip(*points, strict=True)
-        style = "-" if mode == "sync" else "--"
+        style = {"sync": "-", "async": ":"}.get(mode, "--")
         left.plot(ms, success, style, marker="o", label=f"{name} ({mode})")
         right.plot(ms, median, style, marker="o", label=f"{name} ({mode})")
     task = results[0]["task"]

@@ -51,6 +51,22 @@ def test_sweep_points_are_per_compressor_and_mode_sorted_by_latency(plots):
     assert len(points) == 4  # identity sync and async, depthcache with and without the override
 
 
+def test_rtc_lines_are_told_apart_by_their_guidance_cap(plots):
+    """β from the row, or from an older file's ``--rtc-beta`` (5, the default, when absent)."""
+    results = [
+        {"task": "sort", "results": {"identity@0 ms": dict(
+            row(0.0, "rtc", 1.0, [], median=4.0), rtc_max_guidance_weight=0.0)}},
+        {"task": "sort", "command": "python eval_success.py --latency-mode rtc --rtc-beta 0.25",
+         "results": {"identity@0 ms": row(0.0, "rtc", 0.5, [], median=5.0)}},
+        {"task": "sort", "command": "python eval_success.py --latency-mode rtc",
+         "results": {"identity@0 ms": row(0.0, "rtc", 0.25, [], median=6.0)}},
+    ]  # fmt: skip
+    points = plots.sweep_points(results)
+    assert points[("identity", "rtc β=0")] == [(0.0, 1.0, 4.0)]
+    assert points[("identity", "rtc β=0.25")] == [(0.0, 0.5, 5.0)]
+    assert points[("identity", "rtc β=5")] == [(0.0, 0.25, 6.0)]
+
+
 def test_main_writes_one_png_per_task_or_sweep(plots, tmp_path):
     result = {"task": "sort", "results": {
         "identity@50 ms": row(50.0, "sync", 1.0, [20.0, 22.0, 25.0], median=22.0),
