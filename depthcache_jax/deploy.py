@@ -465,7 +465,10 @@ def run_deployment(
     loop = _init_loop(cfg, key, lat)
     records = []
     ended = 0
-    last_delay = None  # the previous call's measured wait: the next RTC call's estimate of d
+    # The previous call's measured wait: the next RTC call's estimate of d. The first call has
+    # nothing queued (no guidance whatever d is); an int from the start keeps `_rtc_plan` at one
+    # compile (None, then an int, would trace it twice).
+    last_delay = 0
     for index in range(cfg.num_calls if num_calls is None else num_calls):
         loop, record, extras = deploy_step(
             cfg, params, text, loop, buckets, stats, measured_latency, last_delay
