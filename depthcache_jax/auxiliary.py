@@ -21,6 +21,7 @@ from jaxtyping import Array, Bool, Float, Int
 from depthcache_jax import branch
 from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.matching import merge_rounds
+from depthcache_jax.protection import attention_protection
 from depthcache_jax.types import AUX_FULL, AUX_MERGE
 
 
@@ -68,22 +69,41 @@ def aux_transition(
     return mode.astype(jnp.int32), first
 
 
+def spread_attention(
+    attention: Float[Array, " N"], previous: Int[Array, " N"]
+) -> Float[Array, " N"]:
+    """Per-patch attention from the slot attention of the call made on ``previous``'s tokens.
+
+    A merged token's attention arrives summed in its representative's slot (`model_call`); each of
+    the group's patches gets an equal share, so a large group does not look attended for its size.
+    ``previous``: for each patch the view-local representative it was merged into (the identity
+    after a Full-View frame, where this returns ``attention`` unchanged).
+    """
+    size = jnp.zeros(attention.shape, jnp.float32).at[previous].add(1.0)
+    return attention[previous] / size[previous]
+
+
 def aux_reduce(
     cfg: DepthCacheConfig,
     tokens: Float[Array, "N D"],
     mode: Int[Array, ""],
     excluded: Bool[Array, " N"] | None = None,
+    attention: Float[Array, " N"] | None = None,
 ) -> Int[Array, " N"]:
     """The wrist view's topology for this frame: identity in Full-View, a uniform merge in Merge.
 
     Merge removes ``⌊aux_merge_ratio · N⌋`` tokens by bipartite soft matching over the whole view
     (one region, no protection), in as many rounds as the ratio needs. ``excluded`` patches (the
     non-finite tokens, see `depthcache_jax.sanitize`) take no part: they stay their own tokens.
+    With ``cfg.aux_protect``, neither do the patches whose per-patch ``attention`` (from
+    `spread_attention`) exceeds μ + ``attention_std``·σ of the view.
     """
     num = tokens.shape[0]
     identity = jnp.arange(num, dtype=jnp.int32)
     wanted = jnp.full((1,), int(cfg.aux_merge_ratio * num + 1e-4), jnp.int32)
     excluded = jnp.zeros((num,), bool) if excluded is None else excluded
+    if cfg.aux_protect and attention is not None:
+        excluded = excluded | attention_protection(attention, cfg.attention_std)
 
     def merge():
         region = jnp.where(excluded, -1, 0).astype(jnp.int32)

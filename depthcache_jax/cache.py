@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from depthcache_jax import branch
-from depthcache_jax.auxiliary import aux_reduce, aux_transition
+from depthcache_jax.auxiliary import aux_reduce, aux_transition, spread_attention
 from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.depth import edge_strength, patch_depth, robot_patches
 from depthcache_jax.matching import group_tokens, merge_rounds, reduce_views
@@ -115,6 +115,10 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         init_valid=jnp.zeros((patches,), bool),
         aux_mode=jnp.asarray(AUX_FULL, jnp.int32),
         aux_gripper=jnp.zeros((), jnp.float32),
+        aux_assignment=jnp.concatenate(
+            [jnp.arange(cfg.views[i].num_patches, dtype=jnp.int32) for i in cfg.auxiliary_indices]
+            or [jnp.zeros((0,), jnp.int32)]
+        ),
         reinit_count=i32(),
         reinit_score=jnp.zeros((), jnp.float32),
         restore_count=i32(),
@@ -140,6 +144,7 @@ def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
         init_valid=state.init_valid,
         aux_mode=state.aux_mode,
         aux_gripper=state.aux_gripper,
+        aux_assignment=state.aux_assignment,
         restore_count=state.restore_count,
         nonfinite_count=state.nonfinite_count,
         reinit_count=_bump(state.reinit_count),
@@ -339,6 +344,17 @@ def _replace_nonfinite(reduced: Reduced, bad: tuple, fill: tuple) -> Reduced:
     return reduced.replace(tokens=tokens)
 
 
+def _aux_attention(cfg: DepthCacheConfig, state: CacheState, frame: Frame, position: int):
+    """The wrist view ``position``'s per-patch attention (`auxiliary.spread_attention` over the
+    topology it was last reduced with), sanitized as the primary's is."""
+    start = sum(cfg.views[i].num_patches for i in cfg.auxiliary_indices if i < position)
+    num = cfg.views[position].num_patches
+    offset = cfg.view_offsets[position]
+    attention = frame.attention[offset : offset + num].astype(jnp.float32)
+    attention = jnp.maximum(jnp.nan_to_num(attention, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+    return spread_attention(attention, state.aux_assignment[start : start + num])
+
+
 def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduced, CacheState]:
     """One DepthCache step: compress this frame's tokens and advance the state.
 
@@ -386,14 +402,17 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
             # this frame's output takes them out.
             assignments.append(split_out(state.assignment, excluded)[0])
         elif cfg.use_auxiliary:
-            assignments.append(aux_reduce(cfg, view_tokens, aux_mode, bad[position]))
+            attention = _aux_attention(cfg, state, frame, position) if cfg.aux_protect else None
+            assignments.append(aux_reduce(cfg, view_tokens, aux_mode, bad[position], attention))
         else:
             assignments.append(identity)
     reduced = reduce_views(tokens, tuple(assignments), num_nonfinite=num_bad)
     reduced = _replace_nonfinite(reduced, bad, fill)
+    aux = [assignments[i] for i in cfg.auxiliary_indices]
     state = state.replace(
         aux_mode=aux_mode,
         aux_gripper=aux_gripper,
+        aux_assignment=jnp.concatenate(aux) if aux else state.aux_assignment,
         frame=_bump(state.frame),
         nonfinite_count=_bump(state.nonfinite_count, num_bad),
     )

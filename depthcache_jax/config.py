@@ -283,6 +283,11 @@ class DepthCacheConfig:
         ``aux_motion_low`` with the gripper stable (the slow final approach to a grasp or a
         placement is not transit). [ours] False: the paper's machine, Full-View only on a gripper
         change (docs/paper-gaps.md).
+      aux_protect: in Merge, keep the wrist patches the model attends to out of the matching: the
+        previous call's attention, spread evenly over the patches of each token it reached, above
+        μ + ``attention_std``·σ of the view (P_att's rule, per frame). The merge count stays
+        ⌊``aux_merge_ratio``·N⌋, taken from the other patches, so ρ is unchanged. [ours] False: the
+        paper's wrist reduction is not given (docs/paper-gaps.md).
       robot_filter: robot self-filtering (`Frame.robot`; ignored when a frame carries no mask):
         patches under the robot's own body are neither moving (eq. (3)) nor changed (eq. (4)),
         never enter the depth history, the re-initialization reference, K-Means or P_edge.
@@ -323,6 +328,7 @@ class DepthCacheConfig:
     aux_gripper_change: float = 0.5
     aux_merge_ratio: float = 0.6
     aux_full_when_slow: bool = False
+    aux_protect: bool = False
     robot_filter: bool = True
     robot_split: bool = True
     robot_patch_fraction: float = 0.0
@@ -365,6 +371,7 @@ class DepthCacheConfig:
             "robot_filter",
             "robot_split",
             "aux_full_when_slow",
+            "aux_protect",
         )
         bools = {name: check_bool(owner, name, getattr(self, name)) for name in flags}
         check_choice(owner, "depth_reduce", self.depth_reduce, ("median", "mean"))
@@ -441,7 +448,9 @@ class DepthCacheConfig:
     def aux_rounds(self) -> int:
         """Bipartite rounds needed for the wrist view's Merge ratio in one frame."""
         share = min(self.aux_merge_ratio, 0.999)
-        return max(1, math.ceil(-math.log2(1.0 - share))) if share > 0 else 1
+        rounds = max(1, math.ceil(-math.log2(1.0 - share))) if share > 0 else 1
+        # Protected patches leave the others a larger share to lose: one round more.
+        return rounds + int(self.aux_protect)
 
     def replace(self, **changes) -> DepthCacheConfig:
         """A copy with some fields changed (``dataclasses.replace``)."""

@@ -129,6 +129,9 @@ class CacheState:
         (they are driven by the same action chunk).
       aux_gripper: float32 scalar, the gripper command in force (the first command of the last
         chunk seen); 0 (neutral, what an all-zero start-of-episode chunk carries) before any.
+      aux_assignment: ``[N_aux]`` int32, the auxiliary views' topology on the last frame, view by
+        view (view-local representatives; the identity in Full-View). The next frame's attention
+        arrives in its slots; ``aux_protect`` spreads it back over the patches.
       reinit_count: int32 scalar, re-initializations so far (saturating; diagnostics).
       reinit_score: float32 scalar, eq. (4)'s left side on the last merging frame (0 in warmup and
         with ``use_reinit`` off; diagnostics, `depthcache_jax.diagnostics`).
@@ -158,6 +161,7 @@ class CacheState:
     init_valid: jax.Array
     aux_mode: jax.Array
     aux_gripper: jax.Array
+    aux_assignment: jax.Array
     reinit_count: jax.Array
     reinit_score: jax.Array
     restore_count: jax.Array

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from core_helpers import small_config
 
-from depthcache_jax.auxiliary import aux_reduce, aux_transition, chunk_signals
+from depthcache_jax.auxiliary import aux_reduce, aux_transition, chunk_signals, spread_attention
 from depthcache_jax.types import AUX_FULL, AUX_MERGE
 
 CFG = small_config()
@@ -118,3 +118,42 @@ def test_full_when_slow_leaves_merge_on_small_motion(mode, motion, gripper, expe
     in_force = jnp.asarray(gripper[0], jnp.float32)
     got, _ = aux_transition(cfg, jnp.asarray(mode, jnp.int32), in_force, chunk(motion, gripper))
     assert int(got) == expected
+
+
+# ---- aux_protect: the wrist patches the model attends to stay whole (docs/paper-gaps.md) -----------
+
+
+def test_spread_attention_gives_each_patch_its_groups_share():
+    """Against a loop written out: a slot's attention over the patches merged into it, equally."""
+    rng = np.random.default_rng(3)
+    previous = np.array([0, 0, 2, 2, 2, 5, 5, 7, 8, 8, 8, 8, 12, 13, 13, 15])
+    attention = np.where(previous == np.arange(16), rng.uniform(size=16), 0.0).astype(np.float32)
+    want = np.zeros(16, np.float32)
+    for patch in range(16):
+        group = previous[patch]
+        want[patch] = attention[group] / np.count_nonzero(previous == group)
+    got = spread_attention(jnp.asarray(attention), jnp.asarray(previous, jnp.int32))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    np.testing.assert_allclose(got.sum(), attention.sum(), rtol=1e-6)  # nothing is lost
+    identity = jnp.arange(16, dtype=jnp.int32)
+    np.testing.assert_array_equal(spread_attention(jnp.asarray(attention), identity), attention)
+
+
+def test_aux_protect_keeps_attended_patches_whole_at_the_same_count():
+    cfg = CFG.replace(aux_protect=True)
+    rng = np.random.default_rng(0)
+    tokens = jnp.asarray(rng.normal(size=(16, 8)).astype(np.float32))
+    attention = np.full(16, 0.01, np.float32)
+    attention[[3, 9]] = 1.0  # μ + σ of this view: only these two exceed it
+    assert (attention > attention.mean() + attention.std()).sum() == 2
+    merged = np.asarray(
+        aux_reduce(cfg, tokens, jnp.asarray(AUX_MERGE), None, jnp.asarray(attention))
+    )
+    for patch in (3, 9):
+        assert merged[patch] == patch and (merged == patch).sum() == 1, "an attended patch merged"
+    kept = (merged == np.arange(16)).sum()
+    assert kept == 16 - int(cfg.aux_merge_ratio * 16), "the Merge count changed"
+    plain = np.asarray(aux_reduce(CFG, tokens, jnp.asarray(AUX_MERGE)))
+    assert (plain[[3, 9]] != [3, 9]).any() or (np.bincount(plain, minlength=16)[[3, 9]] > 1).any()
+    off = np.asarray(aux_reduce(CFG, tokens, jnp.asarray(AUX_MERGE), None, jnp.asarray(attention)))
+    np.testing.assert_array_equal(off, plain)  # the switch off ignores the attention

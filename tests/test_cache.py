@@ -589,8 +589,13 @@ def test_a_nonfinite_token_is_never_merged_and_leaves_no_trace(which):
     assert int(after.aux_mode) == AUX_MERGE
     assert int(np.asarray(out.mask)[wrist].sum()) == int(np.asarray(reduced.mask)[wrist].sum())
     assert out_assignment[CFG.view_offsets[1] + 5] == CFG.view_offsets[1] + 5
-    # No trace in the carried state.
-    chex.assert_trees_all_equal(after.replace(nonfinite_count=state.nonfinite_count), state)
+    # No trace in the carried state but this frame's wrist topology, which is carried as it was
+    # output (view-local) for the next frame's attention.
+    np.testing.assert_array_equal(after.aux_assignment, out_assignment[wrist] - CFG.view_offsets[1])
+    chex.assert_trees_all_equal(
+        after.replace(nonfinite_count=state.nonfinite_count, aux_assignment=state.aux_assignment),
+        state,
+    )
 
 
 # ---- robot self-filtering (Frame.robot; docs/paper-gaps.md) ----------------------------------------
@@ -725,3 +730,34 @@ def test_restore_scope_moving_splits_out_only_the_moving_patches():
     expected[excluded] = np.flatnonzero(excluded)
     np.testing.assert_array_equal(np.asarray(reduced.assignment)[:P], expected)
     check_invariants(cfg, frame, reduced, after)
+
+
+# ---- aux_protect (the wrist's attended patches; docs/paper-gaps.md) --------------------------------
+
+
+def test_aux_protect_reads_the_next_frames_attention_through_the_carried_wrist_topology():
+    """Frame 1 merges the wrist and carries its topology; frame 2's attention, in frame 1's slots
+    (as `model_call` maps it back), falls on one merged group: under ``jit`` and ``vmap`` every
+    patch of that group is its own token on frame 2, and the Merge count is unchanged. (Frame 0
+    is Full-View: the gripper command in force before it is unknown, 0, so the chunk "changes" it.)"""
+    cfg = CFG.replace(aux_protect=True)
+    frames = static_episode(cfg, 3, actions=transit_chunk(cfg))
+    _, (out1, state1) = run(cfg, frames[:2])
+    start = cfg.view_offsets[1]
+    wrist1 = np.asarray(out1.assignment)[start:] - start
+    np.testing.assert_array_equal(state1.aux_assignment, wrist1)
+    sizes = np.bincount(wrist1, minlength=P)
+    rep = int(np.flatnonzero(sizes >= 2)[0])
+    attention = np.zeros(cfg.num_tokens, np.float32)
+    attention[start + np.flatnonzero(sizes)] = 0.01  # every token of frame 1 got a little
+    attention[start + rep] = 1.0  # and one merged token most of it
+    frame2 = frames[2].replace(attention=jnp.asarray(attention))
+    out2, _ = jitted(cfg)(state1, frame2)
+    wrist2 = np.asarray(out2.assignment)[start:] - start
+    for patch in np.flatnonzero(wrist1 == rep):
+        assert wrist2[patch] == patch and (wrist2 == patch).sum() == 1, f"patch {patch} merged"
+    kept = lambda out: int(np.asarray(out.mask)[start:].sum())
+    assert kept(out2) == kept(out1) == P - int(cfg.aux_merge_ratio * P)
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), (state1, frame2))
+    out_b, _ = jax.jit(jax.vmap(functools.partial(dc.step, cfg)))(*batch)
+    np.testing.assert_array_equal(np.asarray(out_b.assignment)[1], np.asarray(out2.assignment))

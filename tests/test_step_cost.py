@@ -11,6 +11,7 @@ episode, with one compile; and once more with every `branch.cond` as a select, w
 runs.
 """
 
+import dataclasses
 import functools
 
 import chex
@@ -71,6 +72,16 @@ def assert_bit_identical(got, want, what=""):
         )
 
 
+#: State fields the frozen step predates: the wrist's carried topology (`aux_protect`, issue 35).
+NEW_FIELDS = ("aux_assignment",)
+
+
+def frozen_fields(state) -> dict:
+    """A state's fields that the frozen step also has, by name."""
+    names = [f.name for f in dataclasses.fields(state) if f.name not in NEW_FIELDS]
+    return {name: getattr(state, name) for name in names}
+
+
 def _poison(frame, t):
     """Non-finite tokens on some frames: NaN in the primary, inf in the wrist, both at once."""
     tokens = list(frame.tokens)
@@ -114,7 +125,7 @@ def jitted(module_step, cfg):
 def run_both(cfg, frames):
     """``[(live reduced, live state, frozen reduced, frozen state, state before)]`` per frame."""
     live, old = dc.init(cfg), frozen.init(cfg)
-    assert_bit_identical(live, old, "init ")
+    assert_bit_identical(frozen_fields(live), frozen_fields(old), "init ")
     rows = []
     for frame in frames:
         before = live
@@ -152,7 +163,7 @@ def test_every_frame_is_bit_identical_to_the_frozen_step(name, robot):
     rows = run_both(cfg, episode(robot))
     for t, (live_out, live, old_out, old, _) in enumerate(rows):
         assert_bit_identical(live_out, old_out, f"{name}/{robot} t={t} reduced")
-        assert_bit_identical(live, old, f"{name}/{robot} t={t} state")
+        assert_bit_identical(frozen_fields(live), frozen_fields(old), f"{name}/{robot} t={t} state")
     kinds = kinds_of(rows)
     wanted = {"warmup", "init", "ramp", "reinit", "nonfinite"}
     wanted |= {"steady, wrist full", "steady, wrist merge"}
@@ -173,7 +184,7 @@ def test_vmap_over_robots_at_different_phases_is_bit_identical():
         live_out, live = live_step(live, frame)
         old_out, old = old_step(old, frame)
         assert_bit_identical(live_out, old_out, f"vmap t={t} reduced")
-        assert_bit_identical(live, old, f"vmap t={t} state")
+        assert_bit_identical(frozen_fields(live), frozen_fields(old), f"vmap t={t} state")
 
 
 def test_scan_over_an_episode_is_bit_identical_and_compiles_once():
@@ -187,7 +198,7 @@ def test_scan_over_an_episode_is_bit_identical_and_compiles_once():
     live_state, live_out = scan(dc.step)
     old_state, old_out = scan(frozen.step)
     assert_bit_identical(live_out, old_out, "scan reduced ")
-    assert_bit_identical(live_state, old_state, "scan state ")
+    assert_bit_identical(frozen_fields(live_state), frozen_fields(old_state), "scan state ")
 
 
 def test_one_compile_over_every_kind_of_frame():
@@ -214,7 +225,7 @@ def test_the_select_path_of_accelerators_is_bit_identical(monkeypatch):
     rows = run_both(cfg, episode("patch"))
     for t, (live_out, live, old_out, old, _) in enumerate(rows):
         assert_bit_identical(live_out, old_out, f"select t={t} reduced")
-        assert_bit_identical(live, old, f"select t={t} state")
+        assert_bit_identical(frozen_fields(live), frozen_fields(old), f"select t={t} state")
 
 
 # ---- random episodes on the 4x4 layout -----------------------------------------------------------
@@ -250,7 +261,7 @@ def small_episodes(draw):
 def test_random_small_episodes_are_bit_identical(frames):
     for t, (live_out, live, old_out, old, _) in enumerate(run_both(SMALL, frames)):
         assert_bit_identical(live_out, old_out, f"t={t} reduced")
-        assert_bit_identical(live, old, f"t={t} state")
+        assert_bit_identical(frozen_fields(live), frozen_fields(old), f"t={t} state")
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
