@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from depthcache_jax import branch
 from depthcache_jax.auxiliary import aux_reduce, aux_transition, spread_attention
@@ -115,15 +115,21 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         init_valid=jnp.zeros((patches,), bool),
         aux_mode=jnp.asarray(AUX_FULL, jnp.int32),
         aux_gripper=jnp.zeros((), jnp.float32),
-        aux_assignment=jnp.concatenate(
-            [jnp.arange(cfg.views[i].num_patches, dtype=jnp.int32) for i in cfg.auxiliary_indices]
-            or [jnp.zeros((0,), jnp.int32)]
-        ),
+        aux_assignment=_aux_identity(cfg),
         reinit_count=i32(),
         reinit_score=jnp.zeros((), jnp.float32),
         restore_count=i32(),
         nonfinite_count=i32(),
     )
+
+
+def _aux_identity(cfg: DepthCacheConfig) -> Int[Array, " N"]:
+    """The wrist views' identity topology, carried only where ``aux_protect`` reads it (else
+    empty: a steady frame does not pay for a leaf nothing reads)."""
+    if not cfg.aux_protect:
+        return jnp.zeros((0,), jnp.int32)
+    views = [jnp.arange(cfg.views[i].num_patches, dtype=jnp.int32) for i in cfg.auxiliary_indices]
+    return jnp.concatenate(views) if views else jnp.zeros((0,), jnp.int32)
 
 
 @functools.cache
@@ -408,11 +414,12 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
             assignments.append(identity)
     reduced = reduce_views(tokens, tuple(assignments), num_nonfinite=num_bad)
     reduced = _replace_nonfinite(reduced, bad, fill)
-    aux = [assignments[i] for i in cfg.auxiliary_indices]
+    if cfg.aux_protect and cfg.use_auxiliary and cfg.auxiliary_indices:
+        aux = jnp.concatenate([assignments[i] for i in cfg.auxiliary_indices])
+        state = state.replace(aux_assignment=aux)
     state = state.replace(
         aux_mode=aux_mode,
         aux_gripper=aux_gripper,
-        aux_assignment=jnp.concatenate(aux) if aux else state.aux_assignment,
         frame=_bump(state.frame),
         nonfinite_count=_bump(state.nonfinite_count, num_bad),
     )

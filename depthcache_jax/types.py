@@ -131,7 +131,8 @@ class CacheState:
         chunk seen); 0 (neutral, what an all-zero start-of-episode chunk carries) before any.
       aux_assignment: ``[N_aux]`` int32, the auxiliary views' topology on the last frame, view by
         view (view-local representatives; the identity in Full-View). The next frame's attention
-        arrives in its slots; ``aux_protect`` spreads it back over the patches.
+        arrives in its slots; ``aux_protect`` spreads it back over the patches. Empty (``[0]``)
+        unless ``aux_protect`` is on.
       reinit_count: int32 scalar, re-initializations so far (saturating; diagnostics).
       reinit_score: float32 scalar, eq. (4)'s left side on the last merging frame (0 in warmup and
         with ``use_reinit`` off; diagnostics, `depthcache_jax.diagnostics`).

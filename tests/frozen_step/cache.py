@@ -85,9 +85,7 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         aux_gripper=jnp.zeros((), jnp.float32),
         # Not in the frozen step: the live CacheState gained this field later (issue 35's
         # `aux_protect`); the comparison skips it (tests/test_step_cost.py, NEW_FIELDS).
-        aux_assignment=jnp.zeros(
-            (sum(cfg.views[i].num_patches for i in cfg.auxiliary_indices),), jnp.int32
-        ),
+        aux_assignment=jnp.zeros((0,), jnp.int32),
         reinit_count=i32(),
         reinit_score=jnp.zeros((), jnp.float32),
         restore_count=i32(),
