@@ -22,15 +22,15 @@ python3 -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__versi
   2>&1 | tee -a "$LOG"
 
 say "bench_step (batch 1, vmap 64)"
-timeout 80 python3 experiments/bench_step.py --batches 1,64 --batch-steps 20 --out "$OUT" \
+timeout 150 python3 experiments/bench_step.py --layouts preset,pi05 --batches 64 --out "$OUT" \
   2>&1 | tee -a "$LOG"
 
 say "bench_model (split, limits, fast vs reference)"
-timeout 220 python3 experiments/bench_model.py --budget-s 150 --iters 20 --out "$OUT" \
+timeout 170 python3 experiments/bench_model.py --budget-s 110 --iters 20 --out "$OUT" \
   2>&1 | tee -a "$LOG"
 
 say "bench_latency (openpi, lean, every compressor)"
-timeout 200 python3 experiments/bench_latency.py --calls 16 --budget-s 140 --out "$OUT" \
+timeout 200 python3 experiments/bench_latency.py --calls 16 --retention 0.66 --interleave --budget-s 140 --out "$OUT" \
   2>&1 | tee -a "$LOG"
 
 say "done"
