@@ -50,6 +50,7 @@ from depthcache_jax.schedule import (
 )
 from depthcache_jax.types import (
     AUX_FULL,
+    AUX_MERGE,
     MERGING,
     PROTECTED,
     WARMUP,
@@ -116,6 +117,7 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         aux_mode=jnp.asarray(AUX_FULL, jnp.int32),
         aux_gripper=jnp.zeros((), jnp.float32),
         aux_assignment=_aux_identity(cfg),
+        aux_age=jnp.zeros(() if cfg.aux_reuse else (0,), jnp.int32),
         reinit_count=i32(),
         reinit_score=jnp.zeros((), jnp.float32),
         restore_count=i32(),
@@ -124,12 +126,12 @@ def init(cfg: DepthCacheConfig) -> CacheState:
 
 
 def _aux_identity(cfg: DepthCacheConfig) -> Int[Array, " N"]:
-    """The wrist views' identity topology, carried only where ``aux_protect`` reads it (else
-    empty: a steady frame does not pay for a leaf nothing reads)."""
-    if not cfg.aux_protect:
+    """The wrist views' identity topology, carried only where `aux_protect` or `aux_reuse` reads
+    it (else empty: a steady frame does not pay for a leaf nothing reads)."""
+    if not cfg.carries_aux_topology:
         return jnp.zeros((0,), jnp.int32)
     views = [jnp.arange(cfg.views[i].num_patches, dtype=jnp.int32) for i in cfg.auxiliary_indices]
-    return jnp.concatenate(views) if views else jnp.zeros((0,), jnp.int32)
+    return jnp.concatenate(views)
 
 
 @functools.cache
@@ -151,6 +153,7 @@ def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
         aux_mode=state.aux_mode,
         aux_gripper=state.aux_gripper,
         aux_assignment=state.aux_assignment,
+        aux_age=state.aux_age,
         restore_count=state.restore_count,
         nonfinite_count=state.nonfinite_count,
         reinit_count=_bump(state.reinit_count),
@@ -350,15 +353,50 @@ def _replace_nonfinite(reduced: Reduced, bad: tuple, fill: tuple) -> Reduced:
     return reduced.replace(tokens=tokens)
 
 
-def _aux_attention(cfg: DepthCacheConfig, state: CacheState, frame: Frame, position: int):
+def _aux_attention(cfg: DepthCacheConfig, frame: Frame, position: int, carried):
     """The wrist view ``position``'s per-patch attention (`auxiliary.spread_attention` over the
-    topology it was last reduced with), sanitized as the primary's is."""
-    start = sum(cfg.views[i].num_patches for i in cfg.auxiliary_indices if i < position)
+    ``carried`` topology it was last reduced with), sanitized as the primary's is."""
     num = cfg.views[position].num_patches
     offset = cfg.view_offsets[position]
     attention = frame.attention[offset : offset + num].astype(jnp.float32)
     attention = jnp.maximum(jnp.nan_to_num(attention, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
-    return spread_attention(attention, state.aux_assignment[start : start + num])
+    return spread_attention(attention, carried)
+
+
+def _aux_views(cfg: DepthCacheConfig, state: CacheState, frame: Frame, bad, aux_mode):
+    """Every auxiliary view's topology for this frame, and the state's carried wrist topology.
+
+    With `aux_reuse`, a Merge frame that follows a Merge frame takes the carried topology (its
+    non-finite tokens split out, `sanitize.split_out`) until it has been reused ``aux_reuse``
+    times; otherwise the view is matched afresh (`aux_reduce`).
+
+    Returns:
+      ``({position: assignment [N_v]}, state)``.
+    """
+    reuse = jnp.asarray(False)
+    if cfg.aux_reuse:
+        reuse = (state.aux_mode == AUX_MERGE) & (aux_mode == AUX_MERGE)
+        reuse = reuse & (state.aux_age < cfg.aux_reuse)
+    out, start = {}, 0
+    for position in cfg.auxiliary_indices:
+        num = cfg.views[position].num_patches
+        carried = state.aux_assignment[start : start + num] if cfg.carries_aux_topology else None
+        attention = _aux_attention(cfg, frame, position, carried) if cfg.aux_protect else None
+        fresh = lambda p=position, a=attention: aux_reduce(
+            cfg, frame.tokens[p], aux_mode, bad[p], a
+        )
+        if cfg.aux_reuse:
+            out[position] = branch.cond(
+                reuse, lambda c=carried, p=position: split_out(c, bad[p])[0], fresh
+            )
+        else:
+            out[position] = fresh()
+        start += num
+    if cfg.carries_aux_topology:
+        state = state.replace(aux_assignment=jnp.concatenate([out[p] for p in out]))
+    if cfg.aux_reuse:
+        state = state.replace(aux_age=jnp.where(reuse, state.aux_age + 1, 0).astype(jnp.int32))
+    return out, state
 
 
 def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduced, CacheState]:
@@ -400,23 +438,19 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
         aux_mode, aux_gripper = aux_transition(
             cfg, state.aux_mode, state.aux_gripper, frame.actions
         )
+    aux = {}
+    if cfg.use_auxiliary:
+        aux, state = _aux_views(cfg, state, frame.replace(tokens=tokens), bad, aux_mode)
     assignments = []
-    for position, (spec, view_tokens) in enumerate(zip(cfg.views, tokens, strict=True)):
-        identity = jnp.arange(spec.num_patches, dtype=jnp.int32)
+    for position, spec in enumerate(cfg.views):
         if position == index:
             # The carried topology keeps excluded patches in their groups (`sanitize.rejoin`);
             # this frame's output takes them out.
             assignments.append(split_out(state.assignment, excluded)[0])
-        elif cfg.use_auxiliary:
-            attention = _aux_attention(cfg, state, frame, position) if cfg.aux_protect else None
-            assignments.append(aux_reduce(cfg, view_tokens, aux_mode, bad[position], attention))
         else:
-            assignments.append(identity)
+            assignments.append(aux.get(position, jnp.arange(spec.num_patches, dtype=jnp.int32)))
     reduced = reduce_views(tokens, tuple(assignments), num_nonfinite=num_bad)
     reduced = _replace_nonfinite(reduced, bad, fill)
-    if cfg.aux_protect and cfg.use_auxiliary and cfg.auxiliary_indices:
-        aux = jnp.concatenate([assignments[i] for i in cfg.auxiliary_indices])
-        state = state.replace(aux_assignment=aux)
     state = state.replace(
         aux_mode=aux_mode,
         aux_gripper=aux_gripper,

@@ -288,6 +288,11 @@ class DepthCacheConfig:
         μ + ``attention_std``·σ of the view (P_att's rule, per frame). The merge count stays
         ⌊``aux_merge_ratio``·N⌋, taken from the other patches, so ρ is unchanged. [ours] False: the
         paper's wrist reduction is not given (docs/paper-gaps.md).
+      aux_reuse: in Merge, reuse the wrist topology matched on an earlier Merge frame for up to
+        this many following Merge frames before matching afresh (issue 36: a Merge frame then
+        costs a gather, not a bipartite matching). The reused groups average this frame's tokens
+        under the earlier pairing, so this is an approximation (docs/paper-gaps.md has its measured
+        effect). A non-finite token leaves its reused group. [ours] 0: match every frame, exact.
       robot_filter: robot self-filtering (`Frame.robot`; ignored when a frame carries no mask):
         patches under the robot's own body are neither moving (eq. (3)) nor changed (eq. (4)),
         never enter the depth history, the re-initialization reference, K-Means or P_edge.
@@ -329,6 +334,7 @@ class DepthCacheConfig:
     aux_merge_ratio: float = 0.6
     aux_full_when_slow: bool = False
     aux_protect: bool = False
+    aux_reuse: int = 0
     robot_filter: bool = True
     robot_split: bool = True
     robot_patch_fraction: float = 0.0
@@ -349,6 +355,7 @@ class DepthCacheConfig:
         }
         ints["history_len"] = check_int(owner, "history_len", self.history_len, 2, optional=True)
         ints["merge_rounds"] = check_int(owner, "merge_rounds", self.merge_rounds, 1, optional=True)
+        ints["aux_reuse"] = check_int(owner, "aux_reuse", self.aux_reuse, 0)
         unit = ("r_min", "r_max", "uniform_ratio", "aux_merge_ratio", "restore_fraction")
         unit += ("robot_patch_fraction",)
         floats = {name: check_float(owner, name, getattr(self, name), 0.0, 1.0) for name in unit}
@@ -451,6 +458,15 @@ class DepthCacheConfig:
         rounds = max(1, math.ceil(-math.log2(1.0 - share))) if share > 0 else 1
         # Protected patches leave the others a larger share to lose: one round more.
         return rounds + int(self.aux_protect)
+
+    @property
+    def carries_aux_topology(self) -> bool:
+        """Whether the state carries the wrist topology (`aux_protect` or `aux_reuse` reads it)."""
+        return (
+            self.use_auxiliary
+            and bool(self.auxiliary_indices)
+            and (self.aux_protect or self.aux_reuse > 0)
+        )
 
     def replace(self, **changes) -> DepthCacheConfig:
         """A copy with some fields changed (``dataclasses.replace``)."""

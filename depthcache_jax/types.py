@@ -163,6 +163,7 @@ class CacheState:
     aux_mode: jax.Array
     aux_gripper: jax.Array
     aux_assignment: jax.Array
+    aux_age: jax.Array
     reinit_count: jax.Array
     reinit_score: jax.Array
     restore_count: jax.Array

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import re
@@ -64,9 +65,15 @@ STEADY = ("warmup, wrist Full-View", "steady, wrist Full-View")
 WRIST_MERGE = ("warmup, wrist Merge", "steady, wrist Merge")
 
 
-def step_functions(old: bool) -> dict:
-    """``{"new": step, "old": the frozen step before issue 36}`` (``old`` when asked and found)."""
+def step_functions(old: bool, reuse: int = 0) -> dict:
+    """``{"new": step, "old": the frozen step before issue 36}`` (``old`` when asked and found),
+    and with ``reuse`` ``"reuse<K>"``: the step at ``aux_reuse=K`` (an approximation, batch 1
+    only; its config change rides on the function as ``changes``)."""
     steps = {"new": step}
+    if reuse:
+        variant = functools.partial(step)
+        variant.changes = {"aux_reuse": reuse}
+        steps[f"reuse{reuse}"] = variant
     if old:
         sys.path.insert(0, str(ROOT / "tests"))
         try:
@@ -93,14 +100,17 @@ def bench_episode(cfg, frames, steps: dict, reps: int) -> list[dict]:
     times the identity compressor's step on the same frame (``identity_ms``): what any step that
     takes this `Frame` and returns a `Reduced` of every token costs, the floor of a steady frame."""
     first = jax.tree.map(lambda leaf: leaf[0], frames)
+    configs = {name: cfg.replace(**getattr(fn, "changes", {})) for name, fn in steps.items()}
     compiled = {
-        name: jax.jit(lambda s, f, fn=fn: fn(cfg, s, f)).lower(init(cfg), first).compile()
+        name: jax.jit(lambda s, f, fn=fn, c=configs[name]: fn(c, s, f))
+        .lower(init(configs[name]), first)
+        .compile()
         for name, fn in steps.items()
     }
     identity = compressors.get("identity", views=cfg.views)
     floor_state = identity.init()
     floor = jax.jit(identity.step).lower(floor_state, first).compile()
-    states = dict.fromkeys(steps, init(cfg))
+    states = {name: init(configs[name]) for name in steps}
     rows = []
     for t in range(jax.tree.leaves(frames)[0].shape[0]):
         frame = jax.block_until_ready(jax.tree.map(lambda leaf, t=t: leaf[t], frames))
@@ -184,9 +194,10 @@ def run_layout(name: str, steps: dict, args) -> dict:
         cells = ", ".join(f"{n} {_fmt(entry[f'{n}_ms'])} ms" for n in steps)
         print(f"  {group:32s} {entry['frames']:3d} frames: {cells}", flush=True)
     vmap = []
+    exact = {name: fn for name, fn in steps.items() if not hasattr(fn, "changes")}
     for batch in [int(b) for b in args.batches.split(",") if b]:
         start = time.perf_counter()
-        vmap.append(bench_vmap(cfg, frames, steps, batch, args.vmap_reps, args.staggered_steps))
+        vmap.append(bench_vmap(cfg, frames, exact, batch, args.vmap_reps, args.staggered_steps))
         print(
             f"[{name}] vmap {batch} ({time.perf_counter() - start:.0f} s): {vmap[-1]}", flush=True
         )
@@ -216,6 +227,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--vmap-reps", type=int, default=3, help="calls per kind under vmap")
     parser.add_argument("--staggered-steps", type=int, default=10, help="staggered vmap steps")
     parser.add_argument("--no-old", action="store_true", help="time the current step only")
+    parser.add_argument(
+        "--reuse", type=int, default=0, help="also time the step at aux_reuse=K (batch 1)"
+    )
     parser.add_argument("--note", action="append", default=[], help="a line for the result file")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
@@ -224,7 +238,7 @@ def main(argv=None) -> dict:
     device = jax.devices()[0]
     tag = re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
     print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}", flush=True)
-    steps = step_functions(not args.no_old)
+    steps = step_functions(not args.no_old, args.reuse)
     load_start = list(os.getloadavg())
     layouts = [run_layout(name, steps, args) for name in args.layouts.split(",") if name]
     result = {
@@ -298,6 +312,8 @@ def _layout_markdown(layout: dict, names, platform: str) -> list[str]:
         verdict = _verdict(entry["new_ms"], target) if target else ""
         label = f"**{group}**" if group in ("steady", "topology", "episode") else group
         lines.append(f"| {label} | {entry['frames']} | " + " | ".join(cells) + f" | {verdict} |")
+    names = [n for n in names if not n.startswith("reuse")]  # batch 1 only
+    head = " | ".join(f"{n} ms" for n in names)
     for vmap in layout["vmap"]:
         batch = vmap["batch"]
         lines += [

@@ -756,3 +756,64 @@ def test_aux_protect_reads_the_next_frames_attention_through_the_carried_wrist_t
     batch = jax.tree.map(lambda x: jnp.stack([x, x]), (state1, frame2))
     out_b, _ = jax.jit(jax.vmap(functools.partial(dc.step, cfg)))(*batch)
     np.testing.assert_array_equal(np.asarray(out_b.assignment)[1], np.asarray(out2.assignment))
+
+
+# ---- aux_reuse (issue 36: a Merge frame without a fresh matching) ----------------------------------
+
+
+def _wrist(out, cfg):
+    start = cfg.view_offsets[1]
+    return np.asarray(out.assignment)[start:] - start
+
+
+def test_aux_reuse_keeps_the_wrist_topology_for_that_many_merge_frames_then_matches_afresh():
+    """Frames 1..5 are Merge (frame 0 Full-View: the command in force changes). With aux_reuse = 2,
+    frames 2 and 3 take frame 1's topology, frame 4 matches afresh and frame 5 reuses it; each
+    reused frame's wrist tokens are this frame's group means (a NumPy reference); under ``scan``
+    the whole episode compiles once and gives the per-step results."""
+    cfg = CFG.replace(aux_reuse=2)
+    frames = static_episode(cfg, 6, actions=transit_chunk(cfg), seed=4)
+    rows = run(cfg, frames)
+    exact = run(CFG, frames)  # the default: matched every frame
+    wrist = [_wrist(out, cfg) for out, _ in rows]
+    assert [int(state.aux_age) for _, state in rows] == [0, 0, 1, 2, 0, 1]
+    np.testing.assert_array_equal(wrist[2], wrist[1])
+    np.testing.assert_array_equal(wrist[3], wrist[1])
+    np.testing.assert_array_equal(wrist[5], wrist[4])
+    for t in (1, 4):  # a matching frame is the exact step's
+        np.testing.assert_array_equal(wrist[t], _wrist(exact[t][0], CFG))
+    assert not np.array_equal(wrist[2], _wrist(exact[2][0], CFG)), "frame 2 would match otherwise"
+    start = cfg.view_offsets[1]
+    tokens = np.asarray(frames[3].tokens[1])
+    out = rows[3][0]
+    for rep in np.unique(wrist[3]):
+        want = tokens[wrist[3] == rep].mean(0)
+        np.testing.assert_allclose(out.tokens[start + rep], want, rtol=1e-5, atol=1e-6)
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *frames)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def scan(state, frames):
+        return jax.lax.scan(lambda s, f: dc.step(cfg, s, f)[::-1], state, frames)
+
+    _, outs = scan(dc.init(cfg), stacked)
+    for t in range(6):
+        np.testing.assert_array_equal(
+            np.asarray(outs.assignment)[t], np.asarray(rows[t][0].assignment)
+        )
+
+
+def test_aux_reuse_splits_a_nonfinite_token_out_of_its_reused_group():
+    cfg = CFG.replace(aux_reuse=3)
+    frames = static_episode(cfg, 3, actions=transit_chunk(cfg), seed=4)
+    rows = run(cfg, frames[:2])
+    wrist1 = _wrist(rows[1][0], cfg)
+    member = int(np.flatnonzero(wrist1 != np.arange(P))[0])  # a merged, non-representative patch
+    tokens = list(frames[2].tokens)
+    tokens[1] = tokens[1].at[member, 0].set(jnp.nan)
+    out, state = jitted(cfg)(rows[1][1], frames[2].replace(tokens=tuple(tokens)))
+    wrist2 = _wrist(out, cfg)
+    assert int(state.aux_age) == 1 and wrist2[member] == member
+    others = np.arange(P) != member
+    np.testing.assert_array_equal(wrist2[others], wrist1[others])
+    assert np.isfinite(np.asarray(out.tokens)).all() and int(out.num_nonfinite) == 1

@@ -112,6 +112,7 @@ BAD_VALUES = {
     "robot_patch_fraction": [-0.1, 1.5, "0"],
     "aux_full_when_slow": [0],
     "aux_protect": [1, "False"],
+    "aux_reuse": [-1, 1.5, None],
 }
 
 

@@ -72,8 +72,9 @@ def assert_bit_identical(got, want, what=""):
         )
 
 
-#: State fields the frozen step predates: the wrist's carried topology (`aux_protect`, issue 35).
-NEW_FIELDS = ("aux_assignment",)
+#: State fields the frozen step predates: the wrist's carried topology and its age (`aux_protect`,
+#: issue 35; `aux_reuse`, issue 36).
+NEW_FIELDS = ("aux_assignment", "aux_age")
 
 
 def frozen_fields(state) -> dict:

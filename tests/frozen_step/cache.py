@@ -86,6 +86,7 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         # Not in the frozen step: the live CacheState gained this field later (issue 35's
         # `aux_protect`); the comparison skips it (tests/test_step_cost.py, NEW_FIELDS).
         aux_assignment=jnp.zeros((0,), jnp.int32),
+        aux_age=jnp.zeros((0,), jnp.int32),
         reinit_count=i32(),
         reinit_score=jnp.zeros((), jnp.float32),
         restore_count=i32(),
