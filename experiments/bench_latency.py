@@ -73,6 +73,7 @@ from common import device_tag, provenance  # noqa: E402
 from depthcache_jax import compressors, deploy, models, progress, rollout, sim  # noqa: E402
 from depthcache_jax.cli import fit_compressor, resolve_loop  # noqa: E402
 from depthcache_jax.compact import make_buckets, select_bucket  # noqa: E402
+from depthcache_jax.overrides import parse_overrides  # noqa: E402
 
 COMPRESSORS = ("depthcache", "fastv", "tome_uniform", "random", "pool2x2")
 
@@ -107,6 +108,18 @@ def _openpi_act(cfg, model3, params, text, reduced, zero_camera, key):
     num = cfg.num_tokens
     chunk = actions[0, :, : rollout.SIM_ACTION_DIM].astype(jnp.float32)
     return chunk, attention[0, :num], reduced.mask, reduced.mask.sum().astype(jnp.int32)
+
+
+def parse_row(name: str) -> tuple[str, dict]:
+    """``"depthcache[aux_reuse=4]"`` → ``("depthcache", {"aux_reuse": 4})``: a registry name with
+    config changes (`overrides.parse_overrides`; several joined by ``+`` in the brackets), so one
+    run can time a compressor at its defaults and with a switch, interleaved, as separate rows."""
+    base, bracket, rest = name.partition("[")
+    if not bracket:
+        return name, {}
+    if not rest.endswith("]"):
+        raise SystemExit(f"--compressors: expected NAME[FIELD=VALUE,...], got {name!r}")
+    return base, parse_overrides([item for item in rest[:-1].split("+") if item])
 
 
 # ---- the loop -----------------------------------------------------------------------------------
@@ -418,7 +431,8 @@ def main(argv=None):
     zero_camera = jnp.zeros((1, size, size, 3), jnp.uint8)
 
     def fast_row(name):
-        compressor = compressors.get(name)
+        base, changes = parse_row(name)
+        compressor = compressors.get(base).replace(**changes)
         if args.retention is not None and hasattr(compressor.config, "retention"):
             compressor = compressor.replace(retention=args.retention)  # the baselines at ρ
         compressor, _ = fit_compressor(compressor, lean, {})  # FastV's K < depth

@@ -72,3 +72,14 @@ def test_policy_cpu_loads_the_trained_checkpoint_and_drives_itself(bench, tmp_pa
     saved = json.loads((tmp_path / "bench_latency_cpu_policy_cpu.json").read_text())
     assert saved["weights"] == info["weights"] and saved["rows"] == []
     assert "Not run: lean" in (tmp_path / "bench_latency_cpu_policy_cpu.md").read_text()
+
+
+def test_a_row_name_can_carry_config_changes(bench):
+    assert bench.parse_row("depthcache") == ("depthcache", {})
+    assert bench.parse_row("depthcache[aux_reuse=4]") == ("depthcache", {"aux_reuse": 4})
+    assert bench.parse_row("depthcache[aux_reuse=2+aux_protect=True]") == (
+        "depthcache",
+        {"aux_reuse": 2, "aux_protect": True},
+    )
+    with pytest.raises(SystemExit, match="NAME"):
+        bench.parse_row("depthcache[aux_reuse=4")
