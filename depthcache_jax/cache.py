@@ -449,6 +449,8 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
             assignments.append(split_out(state.assignment, excluded)[0])
         else:
             assignments.append(aux.get(position, jnp.arange(spec.num_patches, dtype=jnp.int32)))
+    # The wrist in Full-View is scattered like any view: passing it through under a
+    # `branch.cond` (`reduce_views`' identity path) measured no faster here (docs/step-cost.md).
     reduced = reduce_views(tokens, tuple(assignments), num_nonfinite=num_bad)
     reduced = _replace_nonfinite(reduced, bad, fill)
     state = state.replace(

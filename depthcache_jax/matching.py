@@ -188,6 +188,7 @@ def reduce_views(
     tokens: tuple[Float[Array, "N_v D"], ...],
     assignments: tuple[Int[Array, " N_v"], ...],
     num_nonfinite: Int[Array, ""] | int = 0,
+    identity: tuple[bool | Bool[Array, ""], ...] | None = None,
 ):
     """Builds a `Reduced` over all views from each view's tokens and (view-local) topology.
 
@@ -195,21 +196,44 @@ def reduce_views(
     the input dtype (means are computed in float32). ``num_nonfinite`` is the count of non-finite
     input tokens the caller replaced (`depthcache_jax.sanitize`), reported as
     `Reduced.num_nonfinite`.
+
+    ``identity``, per view: ``True`` when its assignment is the identity by construction, or a
+    traced bool scalar saying so on this frame (the wrist in Full-View). Such a view skips the
+    scatter: its sums are its tokens with ``-0.0`` as ``+0.0`` (what adding them to zeros gives)
+    and its sizes ones, bit for bit the same `Reduced`. A traced predicate picks the
+    path with `branch.cond` (on the CPU at batch 1 only the live one runs).
     """
     from depthcache_jax.types import Reduced  # local: types imports nothing from here
 
     dtype = jnp.result_type(*[t.dtype for t in tokens])
     total = sum(view_tokens.shape[0] for view_tokens in tokens)
+    identity = (False,) * len(tokens) if identity is None else identity
     # One buffer for every view, each view's members scatter-added into its own slots in patch
     # order: the same sums as a segment sum per view (`group_tokens`), bit for bit, without a
     # zero buffer per view (XLA copies a shared one) or a concatenation pass.
     sums = jnp.zeros((total, tokens[0].shape[1]), jnp.float32)
     sizes, globals_ = [], []
     offset = 0
-    for view_tokens, assignment in zip(tokens, assignments, strict=True):
+    for view_tokens, assignment, same in zip(tokens, assignments, identity, strict=True):
         ids = assignment + offset
-        sums = sums.at[ids].add(view_tokens.astype(jnp.float32), mode="drop")
-        sizes.append(_group_sizes(assignment))
+        values = view_tokens.astype(jnp.float32)
+
+        def scatter(sums, ids=ids, values=values, assignment=assignment):
+            return sums.at[ids].add(values, mode="drop"), _group_sizes(assignment)
+
+        def passthrough(sums, offset=offset, values=values):
+            # 0.0 + x, as the scatter adds it: -0.0 becomes +0.0 (a select XLA cannot fold away).
+            plus_zero = jnp.where(values == 0.0, 0.0, values)
+            sums = jax.lax.dynamic_update_slice(sums, plus_zero, (offset, 0))
+            return sums, jnp.ones((values.shape[0],), jnp.int32)
+
+        if same is True:
+            sums, view_sizes = passthrough(sums)
+        elif same is False:
+            sums, view_sizes = scatter(sums)
+        else:
+            sums, view_sizes = branch.cond(same, passthrough, scatter, sums)
+        sizes.append(view_sizes)
         globals_.append(ids)
         offset += view_tokens.shape[0]
     sizes = jnp.concatenate(sizes)

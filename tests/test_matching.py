@@ -1,7 +1,9 @@
 """matching.py: region-restricted bipartite soft matching vs a NumPy ToMe reference."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -135,3 +137,35 @@ def test_first_max_on_wide_rows_where_the_vectorised_max_drops_nans():
     scores = jnp.asarray(scores)
     got = _first_max(scores, scores.max(axis=1))
     np.testing.assert_array_equal(got, jnp.argmax(scores, axis=1))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+@pytest.mark.parametrize("how", ["static", "traced"])
+def test_reduce_views_identity_path_is_the_scatter_bit_for_bit(dtype, how):
+    """A view declared identity (statically or by a traced predicate under ``jit``) gives the
+    scatter's `Reduced`, bit for bit, -0.0 (0.0 + -0.0 = +0.0 in the scatter) and NaN included;
+    the values against a NumPy reference: tokens with -0.0 as +0.0, sizes 1."""
+    rng = np.random.default_rng(1)
+    wrist = rng.normal(size=(6, 3)).astype(np.float32)
+    wrist[0, 0], wrist[2, 1], wrist[4, 2] = -0.0, np.nan, 0.0
+    views = (jnp.asarray(rng.normal(size=(4, 3)), dtype), jnp.asarray(wrist, dtype))
+    assignments = (jnp.asarray([1, 1, 2, 3]), jnp.arange(6))
+    want = reduce_views(views, assignments)
+
+    def bits(reduced):
+        return [np.atleast_1d(np.asarray(x)).view(np.uint8) for x in jax.tree.leaves(reduced)]
+
+    if how == "static":
+        got = reduce_views(views, assignments, identity=(False, True))
+    else:
+        fn = jax.jit(lambda v, a, same: reduce_views(v, a, identity=(False, same)))
+        got = fn(views, assignments, jnp.asarray(True))
+        scattered = fn(views, assignments, jnp.asarray(False))
+        for g, w in zip(bits(scattered), bits(want), strict=True):
+            np.testing.assert_array_equal(g, w)
+    for g, w in zip(bits(got), bits(want), strict=True):
+        np.testing.assert_array_equal(g, w)
+    reference = np.where(wrist == 0.0, np.float32(0.0), wrist).astype(np.asarray(views[1]).dtype)
+    out = np.asarray(got.tokens)[4:]
+    np.testing.assert_array_equal(out.view(np.uint8), reference.view(np.uint8))
+    assert not np.signbit(out[0, 0]) and np.asarray(got.sizes)[4:].tolist() == [1] * 6

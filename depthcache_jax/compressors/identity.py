@@ -46,5 +46,6 @@ def step(config: IdentityConfig, state: CounterState, frame: Frame) -> tuple[Red
     check_compressor_state(init, config, state)
     tokens, _, num_bad = sanitize_views(tuple(frame.tokens))
     assignments = tuple(identity_assignment(v) for v in config.views)
-    reduced = reduce_views(tokens, assignments, num_nonfinite=num_bad)
+    identity = (True,) * len(assignments)  # no scatter: every view passes through
+    reduced = reduce_views(tokens, assignments, num_nonfinite=num_bad, identity=identity)
     return reduced, CounterState(frame=bump(state.frame))
