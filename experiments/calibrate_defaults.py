@@ -98,8 +98,8 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--wrist",
         default="0.6:0.15:0.3,0.75:0.15:0.3,0.75:0.3:0.5,0.75:0.5:0.8",
-        help="stage 2 points aux_merge_ratio:aux_motion_low:aux_motion_high[:slow],... (slow: "
-        "aux_full_when_slow)",
+        help="stage 2 points aux_merge_ratio:aux_motion_low:aux_motion_high[:slow][:protect],... "
+        "(slow: aux_full_when_slow; protect: aux_protect)",
     )
     parser.add_argument(
         "--resume",
@@ -137,13 +137,18 @@ def main(argv=None) -> dict:
     best = min(result["stage1"], key=lambda p: abs(steady_total(p) - TARGET_NO_AUX))
     r_min = result["chosen"]["r_min"] = best["settings"]["r_min"]
     for item in args.wrist.split(",") if args.wrist else ():
-        ratio, low, high, *slow = item.split(":")
+        ratio, low, high, *flags = item.split(":")
         ratio, low, high = float(ratio), float(low), float(high)
         settings = {"r_min": r_min, "aux_merge_ratio": ratio}
         if (low, high) != (0.15, 0.3):  # the defaults: keep the earlier points' settings
             settings |= {"aux_motion_low": low, "aux_motion_high": high}
-        if slow == ["slow"]:
+        unknown = set(flags) - {"slow", "protect"}
+        if unknown:
+            parser.error(f"--wrist {item!r}: unknown flag(s) {sorted(unknown)}")
+        if "slow" in flags:
             settings["aux_full_when_slow"] = True
+        if "protect" in flags:
+            settings["aux_protect"] = True
         measure("stage2", "depthcache", settings)
     if result["stage2"]:
         chosen = choose_wrist(result["stage2"])
