@@ -286,8 +286,9 @@ class DepthCacheConfig:
       aux_protect: in Merge, keep the wrist patches the model attends to out of the matching: the
         previous call's attention, spread evenly over the patches of each token it reached, above
         μ + ``attention_std``·σ of the view (P_att's rule, per frame). The merge count stays
-        ⌊``aux_merge_ratio``·N⌋, taken from the other patches, so ρ is unchanged. [ours] False: the
-        paper's wrist reduction is not given (docs/paper-gaps.md).
+        ⌊``aux_merge_ratio``·N⌋, taken from the other patches, so ρ is unchanged. [gap] True: the
+        paper does not give the wrist reduction; chosen by the calibration's stage-2 rule on the
+        calibration seeds (docs/paper-gaps.md). False is the uniform merge over the whole view.
       aux_reuse: in Merge, reuse the wrist topology matched on an earlier Merge frame for up to
         this many following Merge frames before matching afresh (issue 36: a Merge frame then
         costs a gather, not a bipartite matching). The reused groups average this frame's tokens
@@ -333,7 +334,7 @@ class DepthCacheConfig:
     aux_gripper_change: float = 0.5
     aux_merge_ratio: float = 0.6
     aux_full_when_slow: bool = False
-    aux_protect: bool = False
+    aux_protect: bool = True
     aux_reuse: int = 0
     robot_filter: bool = True
     robot_split: bool = True

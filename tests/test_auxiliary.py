@@ -153,7 +153,8 @@ def test_aux_protect_keeps_attended_patches_whole_at_the_same_count():
         assert merged[patch] == patch and (merged == patch).sum() == 1, "an attended patch merged"
     kept = (merged == np.arange(16)).sum()
     assert kept == 16 - int(cfg.aux_merge_ratio * 16), "the Merge count changed"
-    plain = np.asarray(aux_reduce(CFG, tokens, jnp.asarray(AUX_MERGE)))
+    uniform = CFG.replace(aux_protect=False)
+    plain = np.asarray(aux_reduce(uniform, tokens, jnp.asarray(AUX_MERGE)))
     assert (plain[[3, 9]] != [3, 9]).any() or (np.bincount(plain, minlength=16)[[3, 9]] > 1).any()
-    off = np.asarray(aux_reduce(CFG, tokens, jnp.asarray(AUX_MERGE), None, jnp.asarray(attention)))
-    np.testing.assert_array_equal(off, plain)  # the switch off ignores the attention
+    off = aux_reduce(uniform, tokens, jnp.asarray(AUX_MERGE), None, jnp.asarray(attention))
+    np.testing.assert_array_equal(np.asarray(off), plain)  # the switch off ignores the attention

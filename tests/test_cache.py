@@ -589,8 +589,13 @@ def test_a_nonfinite_token_is_never_merged_and_leaves_no_trace(which):
     assert int(after.aux_mode) == AUX_MERGE
     assert int(np.asarray(out.mask)[wrist].sum()) == int(np.asarray(reduced.mask)[wrist].sum())
     assert out_assignment[CFG.view_offsets[1] + 5] == CFG.view_offsets[1] + 5
-    # No trace in the carried state.
-    chex.assert_trees_all_equal(after.replace(nonfinite_count=state.nonfinite_count), state)
+    # No trace in the carried state but this frame's wrist topology (`aux_protect` carries it as
+    # it was output, view-local, for the next frame's attention).
+    np.testing.assert_array_equal(after.aux_assignment, out_assignment[wrist] - CFG.view_offsets[1])
+    chex.assert_trees_all_equal(
+        after.replace(nonfinite_count=state.nonfinite_count, aux_assignment=state.aux_assignment),
+        state,
+    )
 
 
 # ---- robot self-filtering (Frame.robot; docs/paper-gaps.md) ----------------------------------------

@@ -36,7 +36,8 @@ def test_config_is_a_static_jit_argument():
 def test_rounds_cover_the_scheduled_share():
     assert dc.DepthCacheConfig().rounds == 1
     assert dc.ablation("no_progressive").rounds == 2
-    assert dc.DepthCacheConfig().aux_rounds == 2
+    assert dc.DepthCacheConfig(aux_protect=False).aux_rounds == 2  # 0.6 of the view: 2 rounds
+    assert dc.DepthCacheConfig().aux_rounds == 3  # protected patches leave a larger share
 
 
 @pytest.mark.parametrize(

@@ -37,7 +37,9 @@ from depthcache_jax import branch, synthetic
 from depthcache_jax.depth import robot_patches
 from depthcache_jax.types import AUX_MERGE, MERGING, WARMUP
 
-WIDE = wide_config()
+#: The frozen step predates `aux_protect` (issue 35), so the comparison runs with it off: what it
+#: checks is that the restructuring changed no bit, not the wrist's protection.
+WIDE = wide_config(aux_protect=False)
 #: The configs the comparison runs on: the defaults, one-shot merging (two rounds a frame, the
 #: second often with nothing left to do), restore of the moving patches only, and no robot split.
 CONFIGS = {
