@@ -79,10 +79,23 @@ def step_functions(old: bool, reuse: int = 0) -> dict:
         try:
             from frozen_step import cache as frozen
 
-            steps["old"] = frozen.step
+            old_step = functools.partial(frozen.step)
+            old_step.adapt = _to_frozen
+            steps["old"] = old_step
         except ImportError:
             print("tests/frozen_step not found: timing the new step only", flush=True)
     return steps
+
+
+def _to_frozen(state):
+    """A live state as the frozen step carries it: without the wrist topology and its age (state
+    the frozen step predates; empty leaves, batched or not)."""
+    empty = lambda x: jnp.zeros(x.shape[:-1] + (0,) if x.ndim else (0,), jnp.int32)  # noqa: E731
+    return state.replace(aux_assignment=empty(state.aux_assignment), aux_age=empty(state.aux_age))
+
+
+def _adapt(fn):
+    return getattr(fn, "adapt", lambda state: state)
 
 
 def _bits(tree):
@@ -103,14 +116,14 @@ def bench_episode(cfg, frames, steps: dict, reps: int) -> list[dict]:
     configs = {name: cfg.replace(**getattr(fn, "changes", {})) for name, fn in steps.items()}
     compiled = {
         name: jax.jit(lambda s, f, fn=fn, c=configs[name]: fn(c, s, f))
-        .lower(init(configs[name]), first)
+        .lower(_adapt(fn)(init(configs[name])), first)
         .compile()
         for name, fn in steps.items()
     }
     identity = compressors.get("identity", views=cfg.views)
     floor_state = identity.init()
     floor = jax.jit(identity.step).lower(floor_state, first).compile()
-    states = {name: init(configs[name]) for name in steps}
+    states = {name: _adapt(fn)(init(configs[name])) for name, fn in steps.items()}
     rows = []
     for t in range(jax.tree.leaves(frames)[0].shape[0]):
         frame = jax.block_until_ready(jax.tree.map(lambda leaf, t=t: leaf[t], frames))
@@ -137,22 +150,28 @@ def bench_vmap(cfg, frames, steps: dict, batch: int, reps: int, staggered_steps:
     stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * batch), tree)
     fns = {name: jax.jit(jax.vmap(lambda s, f, fn=fn: fn(cfg, s, f))) for name, fn in steps.items()}
     state0, frame0, _ = next(iter(kinds.values()))
-    compiled = {n: fn.lower(stack(state0), stack(frame0)).compile() for n, fn in fns.items()}
+    compiled = {
+        n: fn.lower(stack(_adapt(steps[n])(state0)), stack(frame0)).compile()
+        for n, fn in fns.items()
+    }
     result = {"batch": batch, "kinds": {}, "staggered": {}}
     for kind, (state, frame, _) in kinds.items():
-        args = (stack(state), stack(frame))
+        args = {n: (stack(_adapt(fn)(state)), stack(frame)) for n, fn in steps.items()}
         millis = {name: [] for name in steps}
         for rep in range(reps + 1):  # the first round warms up
             order = list(steps) if rep % 2 == 0 else list(steps)[::-1]
             for name in order:
-                ms, _ = _timed(compiled[name], *args)
+                ms, _ = _timed(compiled[name], *args[name])
                 if rep:
                     millis[name].append(ms)
         result["kinds"][kind] = {f"{n}_ms": float(np.median(v)) for n, v in millis.items()}
     length = jax.tree.leaves(frames)[0].shape[0]
     offsets = 7 * np.arange(batch)
     gather = jax.jit(lambda idx: jax.tree.map(lambda leaf: leaf[idx], frames))
-    states = {name: jax.vmap(lambda _: init(cfg))(jnp.arange(batch)) for name in steps}
+    states = {
+        name: _adapt(fn)(jax.vmap(lambda _: init(cfg))(jnp.arange(batch)))
+        for name, fn in steps.items()
+    }
     millis = {name: [] for name in steps}
     for t in range(staggered_steps):
         frame = jax.block_until_ready(gather(jnp.asarray((t + offsets) % length)))
