@@ -281,10 +281,7 @@ def _primary_signals(cfg: DepthCacheConfig, state: CacheState, frame: Frame, tok
     known = known & ~robot
     # Change detection (history, eq. (3), eq. (4)) trusts only (nearly) hole-free patches.
     steady = known & (fraction >= cfg.change_valid_fraction)
-    offset = cfg.view_offsets[index]
-    attention = frame.attention[offset : offset + view.num_patches].astype(jnp.float32)
-    # Attention is a non-negative statistic; a corrupted value must not poison the μ + σ threshold.
-    attention = jnp.maximum(jnp.nan_to_num(attention, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+    attention = _view_attention(cfg, frame, index)
     history, history_valid, head = push_history(
         state.depth_history, state.history_valid, state.history_head, depth, steady
     )
@@ -353,14 +350,13 @@ def _replace_nonfinite(reduced: Reduced, bad: tuple, fill: tuple) -> Reduced:
     return reduced.replace(tokens=tokens)
 
 
-def _aux_attention(cfg: DepthCacheConfig, frame: Frame, position: int, carried):
-    """The wrist view ``position``'s per-patch attention (`auxiliary.spread_attention` over the
-    ``carried`` topology it was last reduced with), sanitized as the primary's is."""
-    num = cfg.views[position].num_patches
+def _view_attention(cfg: DepthCacheConfig, frame: Frame, position: int) -> Float[Array, " N"]:
+    """View ``position``'s slice of the frame's attention, float32 and sanitized: attention is a
+    non-negative statistic, and a corrupted value must not poison the μ + σ threshold."""
     offset = cfg.view_offsets[position]
-    attention = frame.attention[offset : offset + num].astype(jnp.float32)
-    attention = jnp.maximum(jnp.nan_to_num(attention, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
-    return spread_attention(attention, carried)
+    attention = frame.attention[offset : offset + cfg.views[position].num_patches]
+    attention = attention.astype(jnp.float32)
+    return jnp.maximum(jnp.nan_to_num(attention, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
 
 
 def _aux_views(cfg: DepthCacheConfig, state: CacheState, frame: Frame, bad, aux_mode):
@@ -381,7 +377,9 @@ def _aux_views(cfg: DepthCacheConfig, state: CacheState, frame: Frame, bad, aux_
     for position in cfg.auxiliary_indices:
         num = cfg.views[position].num_patches
         carried = state.aux_assignment[start : start + num] if cfg.carries_aux_topology else None
-        attention = _aux_attention(cfg, frame, position, carried) if cfg.aux_protect else None
+        attention = None
+        if cfg.aux_protect:  # per patch, over the topology the view was last reduced with
+            attention = spread_attention(_view_attention(cfg, frame, position), carried)
         fresh = lambda p=position, a=attention: aux_reduce(
             cfg, frame.tokens[p], aux_mode, bad[p], a
         )
@@ -440,7 +438,7 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
         )
     aux = {}
     if cfg.use_auxiliary:
-        aux, state = _aux_views(cfg, state, frame.replace(tokens=tokens), bad, aux_mode)
+        aux, state = _aux_views(cfg, state, frame, bad, aux_mode)
     assignments = []
     for position, spec in enumerate(cfg.views):
         if position == index:
