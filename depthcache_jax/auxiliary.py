@@ -89,24 +89,29 @@ def aux_reduce(
     mode: Int[Array, ""],
     excluded: Bool[Array, " N"] | None = None,
     attention: Float[Array, " N"] | None = None,
+    previous: Int[Array, " N"] | None = None,
 ) -> Int[Array, " N"]:
     """The wrist view's topology for this frame: identity in Full-View, a uniform merge in Merge.
 
     Merge removes ``⌊aux_merge_ratio · N⌋`` tokens by bipartite soft matching over the whole view
     (one region, no protection), in as many rounds as the ratio needs. ``excluded`` patches (the
     non-finite tokens, see `depthcache_jax.sanitize`) take no part: they stay their own tokens.
-    With ``cfg.aux_protect``, neither do the patches whose per-patch ``attention`` (from
-    `spread_attention`) exceeds μ + ``attention_std``·σ of the view.
+    With ``cfg.aux_protect``, neither do the patches whose attention exceeds μ + ``attention_std``·σ
+    of the view: ``attention`` per patch, or per slot of ``previous``'s topology (the one the view
+    was last reduced with), which `spread_attention` takes back to the patches. Both happen only in
+    Merge, so a Full-View frame costs nothing for them on the CPU.
     """
     num = tokens.shape[0]
     identity = jnp.arange(num, dtype=jnp.int32)
     wanted = jnp.full((1,), int(cfg.aux_merge_ratio * num + 1e-4), jnp.int32)
     excluded = jnp.zeros((num,), bool) if excluded is None else excluded
-    if cfg.aux_protect and attention is not None:
-        excluded = excluded | attention_protection(attention, cfg.attention_std)
 
     def merge():
-        region = jnp.where(excluded, -1, 0).astype(jnp.int32)
+        out = excluded
+        if cfg.aux_protect and attention is not None:
+            per_patch = attention if previous is None else spread_attention(attention, previous)
+            out = out | attention_protection(per_patch, cfg.attention_std)
+        region = jnp.where(out, -1, 0).astype(jnp.int32)
         return merge_rounds(tokens, identity, region, wanted, cfg.aux_rounds)[0]
 
     # On the CPU at batch 1 the Full-View branch costs nothing; on a GPU and under vmap both run

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from depthcache_jax import branch
-from depthcache_jax.auxiliary import aux_reduce, aux_transition, spread_attention
+from depthcache_jax.auxiliary import aux_reduce, aux_transition
 from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.depth import edge_strength, patch_depth, robot_patches
 from depthcache_jax.matching import group_tokens, merge_rounds, reduce_views
@@ -377,11 +377,9 @@ def _aux_views(cfg: DepthCacheConfig, state: CacheState, frame: Frame, bad, aux_
     for position in cfg.auxiliary_indices:
         num = cfg.views[position].num_patches
         carried = state.aux_assignment[start : start + num] if cfg.carries_aux_topology else None
-        attention = None
-        if cfg.aux_protect:  # per patch, over the topology the view was last reduced with
-            attention = spread_attention(_view_attention(cfg, frame, position), carried)
-        fresh = lambda p=position, a=attention: aux_reduce(
-            cfg, frame.tokens[p], aux_mode, bad[p], a
+        attention = _view_attention(cfg, frame, position) if cfg.aux_protect else None
+        fresh = lambda p=position, a=attention, c=carried: aux_reduce(
+            cfg, frame.tokens[p], aux_mode, bad[p], a, c
         )
         if cfg.aux_reuse:
             out[position] = branch.cond(

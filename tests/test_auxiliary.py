@@ -158,3 +158,30 @@ def test_aux_protect_keeps_attended_patches_whole_at_the_same_count():
     assert (plain[[3, 9]] != [3, 9]).any() or (np.bincount(plain, minlength=16)[[3, 9]] > 1).any()
     off = aux_reduce(uniform, tokens, jnp.asarray(AUX_MERGE), None, jnp.asarray(attention))
     np.testing.assert_array_equal(np.asarray(off), plain)  # the switch off ignores the attention
+
+
+def test_aux_protect_spreads_slot_attention_over_the_previous_topology():
+    """Slot attention on a merged previous topology protects every patch of an attended group,
+    each at its share (the NumPy spread written out), and Full-View ignores it."""
+    cfg = CFG.replace(aux_protect=True)
+    rng = np.random.default_rng(1)
+    tokens = jnp.asarray(rng.normal(size=(16, 8)).astype(np.float32))
+    previous = np.array([0, 0, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15], np.int32)
+    slots = np.full(16, 0.01, np.float32)
+    slots[1] = 0.0  # patch 1 was merged into slot 0: its slot carries no attention of its own
+    slots[0] = 2.0  # one attended slot over two patches: each patch gets 1.0
+    per_patch = slots[previous] / np.bincount(previous, minlength=16)[previous]
+    want_protected = per_patch > per_patch.mean() + per_patch.std()
+    assert list(np.flatnonzero(want_protected)) == [0, 1]
+    merged = np.asarray(
+        aux_reduce(
+            cfg, tokens, jnp.asarray(AUX_MERGE), None, jnp.asarray(slots), jnp.asarray(previous)
+        )
+    )
+    for patch in (0, 1):
+        assert merged[patch] == patch and (merged == patch).sum() == 1, "an attended patch merged"
+    assert (merged == np.arange(16)).sum() == 16 - int(cfg.aux_merge_ratio * 16)
+    full = aux_reduce(
+        cfg, tokens, jnp.asarray(AUX_FULL), None, jnp.asarray(slots), jnp.asarray(previous)
+    )
+    np.testing.assert_array_equal(np.asarray(full), np.arange(16))
