@@ -28,6 +28,7 @@ frame ≤ 0.15 ms and topology frame ≤ 0.5 ms, pi0.5's steady frame ≤ 1 ms; 
 Usage:
   python experiments/bench_step.py                      # both layouts, old vs new
   python experiments/bench_step.py --layouts preset --no-old
+  python experiments/bench_step.py --layouts preset --batches "" --variant aux_protect=False
   python experiments/bench_step.py --layouts small --batches 4 --steps 20   # smoke, seconds
 """
 
@@ -49,6 +50,7 @@ from common import ROOT, run_record
 from profile_step import LAYOUTS, classify, frame_kinds, layout_config
 
 from depthcache_jax import compressors, init, step
+from depthcache_jax.overrides import parse_overrides
 from depthcache_jax.synthetic import make_episode
 
 #: Issue 36's CPU targets and issue 11's GPU targets (ms per frame at batch 1; µs per robot).
@@ -65,15 +67,17 @@ STEADY = ("warmup, wrist Full-View", "steady, wrist Full-View")
 WRIST_MERGE = ("warmup, wrist Merge", "steady, wrist Merge")
 
 
-def step_functions(old: bool, reuse: int = 0) -> dict:
+def step_functions(old: bool, variants: tuple[str, ...] = ()) -> dict:
     """``{"new": step, "old": the frozen step before issue 36}`` (``old`` when asked and found),
-    and with ``reuse`` ``"reuse<K>"``: the step at ``aux_reuse=K`` (an approximation, batch 1
-    only; its config change rides on the function as ``changes``)."""
+    and one column per variant, ``"FIELD=VALUE[,FIELD=VALUE]"``: the step at that config change
+    (batch 1 only; the change rides on the function as ``changes``). ``--reuse K`` is the variant
+    ``aux_reuse=K``, named ``reuse<K>``."""
     steps = {"new": step}
-    if reuse:
+    for spec in variants:
         variant = functools.partial(step)
-        variant.changes = {"aux_reuse": reuse}
-        steps[f"reuse{reuse}"] = variant
+        variant.changes = parse_overrides(spec.split(","))
+        reuse = variant.changes.get("aux_reuse") if len(variant.changes) == 1 else None
+        steps[f"reuse{reuse}" if reuse else spec] = variant
     if old:
         sys.path.insert(0, str(ROOT / "tests"))
         try:
@@ -249,6 +253,13 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--reuse", type=int, default=0, help="also time the step at aux_reuse=K (batch 1)"
     )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE[,FIELD=VALUE]",
+        help="also time the step at this config change, in turn with the others (batch 1)",
+    )
     parser.add_argument("--note", action="append", default=[], help="a line for the result file")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
@@ -257,7 +268,8 @@ def main(argv=None) -> dict:
     device = jax.devices()[0]
     tag = re.sub(r"[^a-z0-9]+", "_", device.device_kind.lower()).strip("_")
     print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}", flush=True)
-    steps = step_functions(not args.no_old, args.reuse)
+    variants = ([f"aux_reuse={args.reuse}"] if args.reuse else []) + args.variant
+    steps = step_functions(not args.no_old, tuple(variants))
     load_start = list(os.getloadavg())
     layouts = [run_layout(name, steps, args) for name in args.layouts.split(",") if name]
     result = {
@@ -331,7 +343,7 @@ def _layout_markdown(layout: dict, names, platform: str) -> list[str]:
         verdict = _verdict(entry["new_ms"], target) if target else ""
         label = f"**{group}**" if group in ("steady", "topology", "episode") else group
         lines.append(f"| {label} | {entry['frames']} | " + " | ".join(cells) + f" | {verdict} |")
-    names = [n for n in names if not n.startswith("reuse")]  # batch 1 only
+    names = [n for n in names if n in ("new", "old")]  # the variants run at batch 1 only
     head = " | ".join(f"{n} ms" for n in names)
     for vmap in layout["vmap"]:
         batch = vmap["batch"]
