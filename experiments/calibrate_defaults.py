@@ -11,6 +11,14 @@ The objective is the paper's own operating points, never our success rate:
    reach it);
 3. re-initializations only where the scene really changes (``perturb``'s push, a placed cube).
 
+Stage 3 (``--split``) asks whether the paper's split of the reduction between the views is the
+one to keep. Table III's 0.88 without the wrist pipeline fixes how much the primary view takes, and
+with it how hard the wrist must be merged to reach 0.68. Stage 3's points move reduction from the
+wrist to the primary view through the two gap values that set the split, ``r_min`` and
+``aux_merge_ratio`` (``r_max`` stays the paper's 0.7). Objective 2 alone then chooses among them
+and the stage-2 choice, by the same rule (`choose_wrist`). Its choice is reported as
+``chosen_split``, apart from ``chosen``: it gives up objective 1, so it is not a default.
+
 Stage 0 (``--compare``, run last) compares the ways of keeping the robot's own arm out of
 eq. (3) and eq. (4) at the current defaults, without the wrist pipeline (`COMPARE`: the paper's literal detectors, robot
 self-filtering with and without ``robot_split``, eq. (4)'s ``increase`` / ``unoccluded`` variants,
@@ -102,6 +110,12 @@ def main(argv=None) -> dict:
         "(slow: aux_full_when_slow; protect: aux_protect)",
     )
     parser.add_argument(
+        "--split",
+        default="",
+        help="stage 3 points r_min:aux_merge_ratio,... (the wrist's stage-2 thresholds and switches "
+        "kept); empty: no stage 3",
+    )
+    parser.add_argument(
         "--resume",
         action="append",
         default=[],
@@ -122,6 +136,7 @@ def main(argv=None) -> dict:
         "stage0": [],
         "stage1": [],
         "stage2": [],
+        "stage3": [],
         "chosen": {},
     }
     stem = args.out / "calibrate_defaults"
@@ -154,9 +169,24 @@ def main(argv=None) -> dict:
         chosen = choose_wrist(result["stage2"])
         result["chosen"] |= {k: v for k, v in chosen["settings"].items() if k != "r_min"}
     write(stem, result)
+    if args.split:
+        split_stage(result, args.split, measure)
+        write(stem, result)
     for label, settings in COMPARE if args.compare else ():
         measure("stage0", "depthcache_no_aux", settings, label)
     return result
+
+
+def split_stage(result: dict, spec: str, measure) -> None:
+    """Stage 3: each ``r_min:aux_merge_ratio`` point of ``spec`` with the rest of stage 2's choice,
+    then `choose_wrist` over them and stage 2's chosen point (``result["chosen_split"]``)."""
+    base = dict(result["chosen"])
+    for item in spec.split(","):
+        r_min, ratio = (float(v) for v in item.split(":"))
+        measure("stage3", "depthcache", base | {"r_min": r_min, "aux_merge_ratio": ratio})
+    paper = [p for p in result["stage2"] if p["settings"] == base]
+    chosen = choose_wrist(result["stage3"] + paper)
+    result["chosen_split"] = chosen["settings"]
 
 
 def choose_wrist(points: list[dict]) -> dict:
@@ -179,7 +209,7 @@ def earlier_points(args) -> dict:
             earlier = json.load(f)
         if (earlier["seed"], earlier["seeds_per_task"]) != (args.seed, args.seeds):
             raise SystemExit(f"--resume {path}: other seeds than --seed/--seeds")
-        for stage in ("stage0", "stage1", "stage2"):
+        for stage in ("stage0", "stage1", "stage2", "stage3"):
             for point in earlier[stage]:
                 record = {k: v for k, v in point.items() if k != "label"}
                 record.setdefault(
@@ -201,13 +231,14 @@ def write(stem: pathlib.Path, result: dict) -> None:
         f"- device: {result.get('device', 'cpu')}; date: {result['date']}",
         f"- calibration seeds: split(key({result['seed']})), {result['seeds_per_task']} per task",
         f"- chosen: {result['chosen']}",
+        f"- chosen split (stage 3, not a default): {result.get('chosen_split', '-')}",
         "",
         "| compressor | settings | mean ρ | steady total ρ (no wrist) | warmup | wrist Merge | "
         "re-inits/ep (pick_place, stack, sort, perturb) | restores/ep | success (calibration "
         "seeds) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for point in result["stage0"] + result["stage1"] + result["stage2"]:
+    for point in result["stage0"] + result["stage1"] + result["stage2"] + result.get("stage3", []):
         stages = point["stages"].values()
         reinits = ", ".join(f"{s['reinits_per_episode']:.2f}" for s in stages)
         lines.append(

@@ -1,0 +1,57 @@
+"""experiments/calibrate_defaults.py's choices, on made-up points (no rollout runs here)."""
+
+import pytest
+from experiment_helpers import load_experiment
+
+
+@pytest.fixture(scope="module")
+def calibrate():
+    return load_experiment("calibrate_defaults")
+
+
+def point(settings, rho, success):
+    tasks = ("pick_place", "stack", "sort", "perturb")
+    return {
+        "settings": settings,
+        "rho": dict.fromkeys(tasks, rho),
+        "success": dict(zip(tasks, success)),
+    }
+
+
+def test_choose_wrist_takes_the_most_success_within_the_band_else_the_closest(calibrate):
+    far = point({"a": 1}, 0.75, (1, 1, 1, 1))  # succeeds most, but 0.07 from 0.68
+    low = point({"a": 2}, 0.69, (1, 0.5, 0.25, 1))
+    high = point({"a": 3}, 0.67, (1, 0.75, 0.5, 1))
+    assert calibrate.choose_wrist([far, low, high]) is high
+    assert calibrate.choose_wrist([far, point({"a": 4}, 0.6, (1, 1, 1, 1))]) is far  # 0.07 < 0.08
+
+
+def test_split_stage_measures_each_point_over_stage_twos_choice_and_may_keep_it(calibrate):
+    paper = {"r_min": 0.25, "aux_merge_ratio": 0.6, "aux_protect": True}
+    measured = {  # (r_min, aux_merge_ratio) -> (mean rho, success)
+        (0.5, 0.45): (0.69, (1, 0.75, 0.75, 1)),
+        (0.7, 0.3): (0.72, (1, 1, 1, 1)),  # outside the band: never chosen over in-band points
+    }
+    result = {
+        "chosen": dict(paper),
+        "stage2": [point(paper, 0.67, (1, 0.5, 0.25, 1))],
+        "stage3": [],
+    }
+    seen = []
+
+    def measure(stage, name, settings):
+        seen.append((stage, name, settings))
+        rho, success = measured[(settings["r_min"], settings["aux_merge_ratio"])]
+        result[stage].append(point(settings, rho, success))
+
+    calibrate.split_stage(result, "0.5:0.45,0.7:0.3", measure)
+    assert [s for s, _, _ in seen] == ["stage3", "stage3"] and {n for _, n, _ in seen} == {
+        "depthcache"
+    }
+    assert seen[0][2] == {"r_min": 0.5, "aux_merge_ratio": 0.45, "aux_protect": True}
+    assert result["chosen_split"] == {"r_min": 0.5, "aux_merge_ratio": 0.45, "aux_protect": True}
+    assert result["chosen"] == paper  # stage 3 never changes the defaults' choice
+    measured[(0.5, 0.45)] = (0.69, (1, 0.25, 0.25, 1))  # worse than the paper's split
+    result["stage3"] = []
+    calibrate.split_stage(result, "0.5:0.45", measure)
+    assert result["chosen_split"] == paper
