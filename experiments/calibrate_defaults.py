@@ -210,7 +210,7 @@ def earlier_points(args) -> dict:
         if (earlier["seed"], earlier["seeds_per_task"]) != (args.seed, args.seeds):
             raise SystemExit(f"--resume {path}: other seeds than --seed/--seeds")
         for stage in ("stage0", "stage1", "stage2", "stage3"):
-            for point in earlier[stage]:
+            for point in earlier.get(stage, []):  # older files have no stage 3
                 record = {k: v for k, v in point.items() if k != "label"}
                 record.setdefault(
                     "measured_by", earlier["command"]

@@ -55,3 +55,18 @@ def test_split_stage_measures_each_point_over_stage_twos_choice_and_may_keep_it(
     result["stage3"] = []
     calibrate.split_stage(result, "0.5:0.45", measure)
     assert result["chosen_split"] == paper
+
+
+def test_earlier_points_reads_files_written_before_stage_three(calibrate, tmp_path):
+    import json
+    import types
+
+    old = {"seed": 7, "seeds_per_task": 16, "command": "earlier", "stage0": [], "stage1": []}
+    old["stage2"] = [{"compressor": "depthcache", "settings": {"r_min": 0.25}}]
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(old))
+    args = types.SimpleNamespace(resume=[str(path)], seed=7, seeds=16)
+    done = calibrate.earlier_points(args)
+    assert list(done.values()) == [old["stage2"][0] | {"measured_by": "earlier"}]
+    with pytest.raises(SystemExit, match="other seeds"):
+        calibrate.earlier_points(types.SimpleNamespace(resume=[str(path)], seed=7, seeds=32))
