@@ -11,7 +11,7 @@ Public API (pure functions over pytrees; the config is a static, hashable argume
 
 from depthcache_jax.cache import init, step
 from depthcache_jax.compact import compact, make_buckets, overflow_count, select_bucket
-from depthcache_jax.config import ActionLayout, DepthCacheConfig, ViewSpec, ablation
+from depthcache_jax.config import ActionLayout, DepthCacheConfig, ViewSpec, ablation, preset
 from depthcache_jax.types import CacheState, Frame, Reduced, check_frame
 
 __all__ = [
@@ -27,6 +27,7 @@ __all__ = [
     "init",
     "make_buckets",
     "overflow_count",
+    "preset",
     "select_bucket",
     "step",
 ]

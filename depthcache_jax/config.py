@@ -484,6 +484,27 @@ ABLATIONS: dict[str, dict] = {
 }
 
 
+# ---- operating points the paper does not give, each chosen on calibration seeds ---------------------
+#: ``balanced``: the split of calibration stage 3 (docs/paper-gaps.md). The defaults follow the
+#: paper's split, the primary view to Table III's 0.88 and the wrist the rest of the way to 0.68;
+#: this one takes more from the primary view (every region at r_max's 0.7) and less from the wrist
+#: (0.45 in Merge), at the same total ρ.
+PRESETS: dict[str, dict] = {
+    "balanced": {"r_min": 0.7, "aux_merge_ratio": 0.45},
+}
+
+
+def preset(name: str, base: DepthCacheConfig | None = None) -> DepthCacheConfig:
+    """The named operating point of ``base`` (default config): ``balanced``.
+
+    >>> preset("balanced").aux_merge_ratio
+    0.45
+    """
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; known: {sorted(PRESETS)}")
+    return (base or DepthCacheConfig()).replace(**PRESETS[name])
+
+
 def ablation(name: str, base: DepthCacheConfig | None = None) -> DepthCacheConfig:
     """The named ablation of ``base`` (default config): ``no_partition``, ``no_protection``, ...
 

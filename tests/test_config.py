@@ -73,6 +73,17 @@ def test_ablations_flip_exactly_one_switch():
         assert len(diff) == 1 and diff[0].startswith("use_"), (name, diff)
 
 
+def test_balanced_preset_takes_one_ratio_at_every_depth_and_a_lighter_wrist():
+    base, balanced = dc.DepthCacheConfig(), dc.preset("balanced")
+    diff = {f for f in base.__dataclass_fields__ if getattr(base, f) != getattr(balanced, f)}
+    assert diff == {"r_min", "aux_merge_ratio"}
+    assert balanced.r_min == balanced.r_max == 0.7  # the paper's r_max; eq. (1) is then flat
+    assert balanced.aux_merge_ratio == 0.45 < base.aux_merge_ratio
+    assert dc.preset("balanced", base.replace(r_max=0.9)).r_max == 0.9  # applied over its base
+    with pytest.raises(KeyError, match="unknown preset 'fast'; known: \\['balanced'\\]"):
+        dc.preset("fast")
+
+
 # Per field, values that must be rejected with a message naming the field: wrong types (a string,
 # a float for an int, an int for a bool) and out-of-range values (negative thresholds, zero sizes).
 BAD_VALUES = {

@@ -21,7 +21,7 @@ import jax
 from depthcache_jax import cache
 from depthcache_jax.compressors import fastv, identity, pool, random_drop, tome_uniform
 from depthcache_jax.compressors.common import DROP, KINDS, MERGE, MODEL
-from depthcache_jax.config import ABLATIONS, DepthCacheConfig, ablation
+from depthcache_jax.config import ABLATIONS, PRESETS, DepthCacheConfig, ablation, preset
 from depthcache_jax.types import Frame, Reduced
 
 
@@ -142,6 +142,8 @@ for _ablation in ABLATIONS:
         f"depthcache_{_ablation}",
         _depthcache(ablation(_ablation), f"depthcache_{_ablation}"),
     )
+for _preset in PRESETS:
+    register(f"depthcache_{_preset}", _depthcache(preset(_preset), f"depthcache_{_preset}"))
 
 register(
     "identity",
