@@ -15,7 +15,7 @@ Stage 3 (``--split``) asks whether the paper's split of the reduction between th
 one to keep. Table III's 0.88 without the wrist pipeline fixes how much the primary view takes, and
 with it how hard the wrist must be merged to reach 0.68. Stage 3's points move reduction from the
 wrist to the primary view through the two gap values that set the split, ``r_min`` and
-``aux_merge_ratio`` (``r_max`` stays the paper's 0.7). Objective 2 alone then chooses among them
+``aux_merge_ratio``, and past them ``r_max`` (the paper's 0.7 unless a point gives it). Objective 2 alone then chooses among them
 and the stage-2 choice, by the same rule (`choose_wrist`). Its choice is reported as
 ``chosen_split``, apart from ``chosen``: it gives up objective 1, so it is not a default.
 
@@ -112,8 +112,8 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--split",
         default="",
-        help="stage 3 points r_min:aux_merge_ratio,... (the wrist's stage-2 thresholds and switches "
-        "kept); empty: no stage 3",
+        help="stage 3 points r_min:aux_merge_ratio[:r_max],... (the wrist's stage-2 thresholds and "
+        "switches kept; r_max the paper's 0.7 unless given); empty: no stage 3",
     )
     parser.add_argument(
         "--resume",
@@ -178,12 +178,18 @@ def main(argv=None) -> dict:
 
 
 def split_stage(result: dict, spec: str, measure) -> None:
-    """Stage 3: each ``r_min:aux_merge_ratio`` point of ``spec`` with the rest of stage 2's choice,
-    then `choose_wrist` over them and stage 2's chosen point (``result["chosen_split"]``)."""
+    """Stage 3: each ``r_min:aux_merge_ratio[:r_max]`` point of ``spec`` with the rest of stage
+    2's choice, then `choose_wrist` over them and stage 2's chosen point
+    (``result["chosen_split"]``)."""
     base = dict(result["chosen"])
     for item in spec.split(","):
-        r_min, ratio = (float(v) for v in item.split(":"))
-        measure("stage3", "depthcache", base | {"r_min": r_min, "aux_merge_ratio": ratio})
+        values = [float(v) for v in item.split(":")]
+        if len(values) not in (2, 3):
+            raise ValueError(f"--split point {item!r}: expected r_min:aux_merge_ratio[:r_max]")
+        settings = {"r_min": values[0], "aux_merge_ratio": values[1]}
+        if len(values) == 3:  # r_max moved too: the primary view past the paper's 0.7
+            settings["r_max"] = values[2]
+        measure("stage3", "depthcache", base | settings)
     paper = [p for p in result["stage2"] if p["settings"] == base]
     chosen = choose_wrist(result["stage3"] + paper)
     result["chosen_split"] = chosen["settings"]

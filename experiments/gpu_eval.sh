@@ -11,7 +11,8 @@
 #   run(command="bash experiments/gpu_eval.sh .ckpt/policy_cpu.tar <commit>",
 #       carry=[".whl", ".ckpt"], timeout_s=600)
 # Environment: COMPRESSORS=a,b (default: every registered one), SEEDS (128), SEED (0, the evaluation
-# seeds; 7 are the calibration seeds), TABLE_S (the table's timeout, 400 s), TABLE=0 (sweeps alone).
+# seeds; 7 are the calibration seeds), TABLE_S (the table's timeout, 400 s), TABLE=0 (sweeps alone),
+# SWEEPS=none (the table alone), EVAL_ARGS (more eval_success flags, e.g. "--set r_min=0.7").
 # Writes under $OUT: results/eval_success_<task>_<gpu>.{json,md} (4 tasks) and the summary table
 # results/eval_success_summary_<gpu>.{json,md} (Tables I / III shape),
 # results/sweep_success_<gpu>.{json,md} and its plots, all as one results.tar, and gpu_eval.log.
@@ -34,13 +35,14 @@ ALL=identity,depthcache,depthcache_no_aux,depthcache_no_partition,depthcache_no_
 ALL=${COMPRESSORS:-$ALL,depthcache_no_protection,depthcache_no_reinit,fastv,tome_uniform,random,pool2x2}
 if [[ "${TABLE:-1}" == 1 ]]; then  # TABLE=0: the sweeps alone
   say "eval_success: every compressor, every task"
+  # shellcheck disable=SC2086
   timeout "${TABLE_S:-400}" python3 experiments/eval_success.py --model "${MODEL:-policy_cpu}" --tasks all \
     --seeds "${SEEDS:-128}" --seed "${SEED:-0}" --match-rho --compressors "$ALL" --checkpoint "$CHECKPOINT" \
-    --out "$OUT/results" 2>&1 | grep -v 'Failed to import' | tee -a "$LOG"
+    --out "$OUT/results" ${EVAL_ARGS:-} 2>&1 | grep -v 'Failed to import' | tee -a "$LOG"
 fi
 
 left=$((540 - (SECONDS - start)))
-if ((left > 90)); then
+if ((left > 90)) && [[ "${SWEEPS:-}" != none ]]; then
   say "sweep_success within $((left - 60)) s"
   # SWEEP_ARGS: more sweep_success flags, e.g. "--rhos=0.8,0.6 --r-max=" (no r_max points)
   # shellcheck disable=SC2086

@@ -57,6 +57,27 @@ def test_split_stage_measures_each_point_over_stage_twos_choice_and_may_keep_it(
     assert result["chosen_split"] == paper
 
 
+def test_split_stage_moves_r_max_only_where_a_point_gives_it_and_rejects_other_shapes(calibrate):
+    paper = {"r_min": 0.25, "aux_merge_ratio": 0.6, "aux_protect": True}
+    result = {
+        "chosen": dict(paper),
+        "stage2": [point(paper, 0.67, (1, 0.5, 0.25, 1))],
+        "stage3": [],
+    }
+    seen = []
+
+    def measure(stage, name, settings):
+        seen.append(settings)
+        result[stage].append(point(settings, 0.68, (1, 1, 1, 1)))
+
+    calibrate.split_stage(result, "0.7:0.45,0.9:0.3:0.9", measure)
+    assert seen[0] == {"r_min": 0.7, "aux_merge_ratio": 0.45, "aux_protect": True}
+    assert seen[1] == {"r_min": 0.9, "aux_merge_ratio": 0.3, "r_max": 0.9, "aux_protect": True}
+    for bad in ("0.7", "0.7:0.45:0.9:1"):
+        with pytest.raises(ValueError, match=f"{bad!r}.*r_min:aux_merge_ratio\\[:r_max\\]"):
+            calibrate.split_stage(result, bad, measure)
+
+
 def test_earlier_points_reads_files_written_before_stage_three(calibrate, tmp_path):
     import json
     import types
