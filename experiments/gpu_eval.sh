@@ -39,6 +39,8 @@ if [[ "${TABLE:-1}" == 1 ]]; then  # TABLE=0: the sweeps alone
   timeout "${TABLE_S:-400}" python3 experiments/eval_success.py --model "${MODEL:-policy_cpu}" --tasks all \
     --seeds "${SEEDS:-128}" --seed "${SEED:-0}" --match-rho --compressors "$ALL" --checkpoint "$CHECKPOINT" \
     --out "$OUT/results" ${EVAL_ARGS:-} 2>&1 | grep -v 'Failed to import' | tee -a "$LOG"
+  status=("${PIPESTATUS[@]}")
+  ((status[0] == 0)) || { say "eval_success failed: exit ${status[0]}"; failed=1; }
 fi
 
 left=$((540 - (SECONDS - start)))
@@ -53,3 +55,4 @@ if ((left > 90)) && [[ "${SWEEPS:-}" != none ]]; then
 fi
 tar -cf "$OUT/results.tar" -C "$OUT" results && rm -rf "$OUT/results"
 say "done"
+exit "${failed:-0}"
