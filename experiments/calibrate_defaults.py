@@ -15,8 +15,8 @@ Stage 3 (``--split``) asks whether the paper's split of the reduction between th
 one to keep. Table III's 0.88 without the wrist pipeline fixes how much the primary view takes, and
 with it how hard the wrist must be merged to reach 0.68. Stage 3's points move reduction from the
 wrist to the primary view through the two gap values that set the split, ``r_min`` and
-``aux_merge_ratio``, and past them ``r_max`` (the paper's 0.7 unless a point gives it). Objective 2 alone then chooses among them
-and the stage-2 choice, by the same rule (`choose_wrist`). Its choice is reported as
+``aux_merge_ratio``, and past them ``r_max`` (the paper's 0.7 unless a point gives it). Objective 2
+alone then chooses among them and the stage-2 choice, by the same rule (`choose_wrist`). Its choice is reported as
 ``chosen_split``, apart from ``chosen``: it gives up objective 1, so it is not a default.
 
 Stage 0 (``--compare``, run last) compares the ways of keeping the robot's own arm out of
@@ -186,9 +186,7 @@ def split_stage(result: dict, spec: str, measure) -> None:
         values = [float(v) for v in item.split(":")]
         if len(values) not in (2, 3):
             raise ValueError(f"--split point {item!r}: expected r_min:aux_merge_ratio[:r_max]")
-        settings = {"r_min": values[0], "aux_merge_ratio": values[1]}
-        if len(values) == 3:  # r_max moved too: the primary view past the paper's 0.7
-            settings["r_max"] = values[2]
+        settings = dict(zip(("r_min", "aux_merge_ratio", "r_max"), values))
         measure("stage3", "depthcache", base | settings)
     paper = [p for p in result["stage2"] if p["settings"] == base]
     chosen = choose_wrist(result["stage3"] + paper)

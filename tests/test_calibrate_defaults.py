@@ -26,16 +26,22 @@ def test_choose_wrist_takes_the_most_success_within_the_band_else_the_closest(ca
     assert calibrate.choose_wrist([far, point({"a": 4}, 0.6, (1, 1, 1, 1))]) is far  # 0.07 < 0.08
 
 
-def test_split_stage_measures_each_point_over_stage_twos_choice_and_may_keep_it(calibrate):
+def after_stage_two():
+    """Stage 2 chose the paper's split (``paper``); ``result`` holds it, before stage 3."""
     paper = {"r_min": 0.25, "aux_merge_ratio": 0.6, "aux_protect": True}
-    measured = {  # (r_min, aux_merge_ratio) -> (mean rho, success)
-        (0.5, 0.45): (0.69, (1, 0.75, 0.75, 1)),
-        (0.7, 0.3): (0.72, (1, 1, 1, 1)),  # outside the band: never chosen over in-band points
-    }
     result = {
         "chosen": dict(paper),
         "stage2": [point(paper, 0.67, (1, 0.5, 0.25, 1))],
         "stage3": [],
+    }
+    return paper, result
+
+
+def test_split_stage_measures_each_point_over_stage_twos_choice_and_may_keep_it(calibrate):
+    paper, result = after_stage_two()
+    measured = {  # (r_min, aux_merge_ratio) -> (mean rho, success)
+        (0.5, 0.45): (0.69, (1, 0.75, 0.75, 1)),
+        (0.7, 0.3): (0.72, (1, 1, 1, 1)),  # outside the band: never chosen over in-band points
     }
     seen = []
 
@@ -58,12 +64,7 @@ def test_split_stage_measures_each_point_over_stage_twos_choice_and_may_keep_it(
 
 
 def test_split_stage_moves_r_max_only_where_a_point_gives_it_and_rejects_other_shapes(calibrate):
-    paper = {"r_min": 0.25, "aux_merge_ratio": 0.6, "aux_protect": True}
-    result = {
-        "chosen": dict(paper),
-        "stage2": [point(paper, 0.67, (1, 0.5, 0.25, 1))],
-        "stage3": [],
-    }
+    _, result = after_stage_two()
     seen = []
 
     def measure(stage, name, settings):
