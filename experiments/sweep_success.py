@@ -56,7 +56,6 @@ from common import device_tag, run_record, write_results  # noqa: E402
 
 from depthcache_jax import compressors, mappings, progress, rollout, sharding, sim  # noqa: E402
 from depthcache_jax.cli import fit_compressor, resolve_loop, shared_checkpoint  # noqa: E402
-from depthcache_jax.config import DepthCacheConfig  # noqa: E402
 
 SWEEPS = ("curve", "r_max", "aux", "eta", "reinit")
 REINIT_CHANGES = ("absolute", "increase", "unoccluded")
@@ -77,17 +76,27 @@ class Point:
 
 
 def plan(
-    sweeps, rhos, r_maxes, etas, curve_compressors, r_min: float | None = None, aux_ratios=()
+    sweeps,
+    rhos,
+    r_maxes,
+    etas,
+    curve_compressors,
+    r_min: float | None = None,
+    aux_ratios=(),
+    depthcache: str = "depthcache",
 ) -> list[Point]:
     """The points of ``sweeps`` in run order, each evaluated once (a point two sweeps share, e.g.
-    DepthCache at an r_max of the curve, is listed under the first). An r_max point keeps
-    ``r_min`` (default: DepthCache's) clipped to at most r_max.
+    DepthCache at an r_max of the curve, is listed under the first). DepthCache's points use the
+    registered compressor ``depthcache`` (e.g. ``depthcache_balanced``, a preset). An r_max point
+    keeps ``r_min`` (default: that compressor's) clipped to at most r_max.
 
     >>> [p.label for p in plan(["eta"], [], [], [0.5, 1.0], [])]
     ['depthcache (merge_window=2)', 'depthcache (merge_window=1)']
+    >>> [p.label for p in plan(["r_max"], [], [0.6], [], [], depthcache="depthcache_balanced")]
+    ['depthcache_balanced (r_max=0.6, r_min=0.6)']
     """
     points: list[Point] = []
-    r_min = DepthCacheConfig().r_min if r_min is None else r_min
+    r_min = compressors.get(depthcache).config.r_min if r_min is None else r_min
 
     def add(point: Point):
         if all((p.compressor, p.settings) != (point.compressor, point.settings) for p in points):
@@ -98,23 +107,23 @@ def plan(
             raise SystemExit(f"--sweeps: unknown sweep {sweep!r}; known: {SWEEPS}")
         if sweep == "curve":
             add(Point("curve", "identity"))
-            add(Point("curve", "depthcache"))
+            add(Point("curve", depthcache))
             for name in curve_compressors:
                 for rho in rhos:
                     add(Point("curve", name, (("retention", float(rho)),)))
         if sweep in ("curve", "r_max"):
             for r_max in r_maxes:
                 settings = (("r_max", float(r_max)), ("r_min", min(r_min, float(r_max))))
-                add(Point("r_max", "depthcache", settings))
+                add(Point("r_max", depthcache, settings))
         if sweep in ("curve", "aux"):
             for ratio in aux_ratios:
-                add(Point("aux", "depthcache", (("aux_merge_ratio", float(ratio)),)))
+                add(Point("aux", depthcache, (("aux_merge_ratio", float(ratio)),)))
         if sweep == "eta":
             for eta in etas:
-                add(Point("eta", "depthcache", (("merge_window", max(1, round(1.0 / eta))),)))
+                add(Point("eta", depthcache, (("merge_window", max(1, round(1.0 / eta))),)))
         if sweep == "reinit":
             for change in REINIT_CHANGES:
-                add(Point("reinit", "depthcache", (("reinit_change", change),)))
+                add(Point("reinit", depthcache, (("reinit_change", change),)))
     return points
 
 
@@ -268,6 +277,12 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
     parser.add_argument("--aux-ratios", default="0.3,0.45,0.75,0.9")
     parser.add_argument("--etas", default="0.05,0.1,0.2,0.5,1.0")
     parser.add_argument("--curve-compressors", default="tome_uniform,random,pool2x2,fastv")
+    parser.add_argument(
+        "--depthcache",
+        default="depthcache",
+        choices=[n for n in compressors.names() if n.startswith("depthcache")],
+        help="the DepthCache compressor of DepthCache's points (e.g. depthcache_balanced)",
+    )
     parser.add_argument("--seeds", type=int, default=128)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -307,6 +322,7 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
         floats(args.etas),
         names(args.curve_compressors),
         aux_ratios=floats(args.aux_ratios),
+        depthcache=args.depthcache,
     )
     start = time.perf_counter()
     device = jax.devices()[0]

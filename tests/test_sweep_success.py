@@ -49,6 +49,28 @@ def test_plan_aux_points_follow_the_r_max_points(sweep):
     ]
 
 
+def test_plan_points_of_a_preset_start_from_its_config(sweep):
+    """--depthcache depthcache_balanced: every DepthCache point is the preset with one field
+    moved, and an r_max point clips the preset's own r_min (0.8), not the default's."""
+    points = sweep.plan(
+        ["curve", "aux"], [], [0.6, 0.9], [], [], aux_ratios=[0.2], depthcache="depthcache_balanced"
+    )
+    assert [p.label for p in points] == [
+        "identity",
+        "depthcache_balanced",
+        "depthcache_balanced (r_max=0.6, r_min=0.6)",
+        "depthcache_balanced (r_max=0.9, r_min=0.8)",
+        "depthcache_balanced (aux_merge_ratio=0.2)",
+    ]
+    import types
+
+    from depthcache_jax import models
+
+    base, model = types.SimpleNamespace(task="pick_place"), models.get_config("policy_cpu")
+    cfg = sweep.loop_config(base, model, points[-1], execute=5).compressor.config
+    assert (cfg.r_min, cfg.r_max, cfg.aux_merge_ratio) == (0.8, 0.8, 0.2)
+
+
 def test_every_point_evaluates_its_own_config(sweep, tmp_path):
     seen = []
 
