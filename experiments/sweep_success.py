@@ -84,11 +84,14 @@ def plan(
     r_min: float | None = None,
     aux_ratios=(),
     depthcache: str = "depthcache",
+    references: bool = True,
 ) -> list[Point]:
     """The points of ``sweeps`` in run order, each evaluated once (a point two sweeps share, e.g.
     DepthCache at an r_max of the curve, is listed under the first). DepthCache's points use the
     registered compressor ``depthcache`` (e.g. ``depthcache_balanced``, a preset). An r_max point
-    keeps ``r_min`` (default: that compressor's) clipped to at most r_max.
+    keeps ``r_min`` (default: that compressor's) clipped to at most r_max. ``references=False``
+    leaves identity and DepthCache's own point out of the curve (a run that splits the curve
+    over processes measures them once).
 
     >>> [p.label for p in plan(["eta"], [], [], [0.5, 1.0], [])]
     ['depthcache (merge_window=2)', 'depthcache (merge_window=1)']
@@ -105,9 +108,10 @@ def plan(
     for sweep in sweeps:
         if sweep not in SWEEPS:
             raise SystemExit(f"--sweeps: unknown sweep {sweep!r}; known: {SWEEPS}")
-        if sweep == "curve":
+        if sweep == "curve" and references:
             add(Point("curve", "identity"))
             add(Point("curve", depthcache))
+        if sweep == "curve":
             for name in curve_compressors:
                 for rho in rhos:
                     add(Point("curve", name, (("retention", float(rho)),)))
@@ -283,6 +287,11 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
         choices=[n for n in compressors.names() if n.startswith("depthcache")],
         help="the DepthCache compressor of DepthCache's points (e.g. depthcache_balanced)",
     )
+    parser.add_argument(
+        "--no-references",
+        action="store_true",
+        help="the curve without identity and DepthCache's own point (measured by another run)",
+    )
     parser.add_argument("--seeds", type=int, default=128)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -323,6 +332,7 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
         names(args.curve_compressors),
         aux_ratios=floats(args.aux_ratios),
         depthcache=args.depthcache,
+        references=not args.no_references,
     )
     start = time.perf_counter()
     device = jax.devices()[0]

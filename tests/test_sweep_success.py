@@ -69,6 +69,8 @@ def test_plan_points_of_a_preset_start_from_its_config(sweep):
     base, model = types.SimpleNamespace(task="pick_place"), models.get_config("policy_cpu")
     cfg = sweep.loop_config(base, model, points[-1], execute=5).compressor.config
     assert (cfg.r_min, cfg.r_max, cfg.aux_merge_ratio) == (0.8, 0.8, 0.2)
+    alone = sweep.plan(["curve"], [0.5], [], [], ["random"], references=False)
+    assert [p.label for p in alone] == ["random (retention=0.5)"]
 
 
 def test_every_point_evaluates_its_own_config(sweep, tmp_path):
