@@ -83,6 +83,34 @@ def spread_attention(
     return attention[previous] / size[previous]
 
 
+def aux_merge_counts(cfg: DepthCacheConfig) -> tuple[int, ...]:
+    """Each auxiliary view's Merge count at ``aux_merge_ratio``: ⌊ratio · N_v⌋, view by view."""
+    return tuple(
+        int(cfg.aux_merge_ratio * cfg.views[i].num_patches + 1e-4) for i in cfg.auxiliary_indices
+    )
+
+
+def aux_allowance(
+    cfg: DepthCacheConfig, credit: Float[Array, ""], unmerged: Int[Array, ""]
+) -> tuple[Int[Array, ""], ...]:
+    """How many tokens each auxiliary view may remove this frame under ``cfg.rho_floor``.
+
+    ``credit``: Σ (kept − rho_floor · N) over the episode's earlier calls; ``unmerged``: the tokens
+    this frame keeps if no auxiliary view merges. Removing R keeps the running mean at or above the
+    floor while ``credit + unmerged − R − rho_floor · N ≥ 0``, so R = ⌊credit + unmerged −
+    rho_floor · N⌋, clipped to ``[0, Σ_v ⌊aux_merge_ratio · N_v⌋]`` and shared over the views in
+    proportion to their patches (each at most its own count).
+    """
+    caps = aux_merge_counts(cfg)
+    sizes = [cfg.views[i].num_patches for i in cfg.auxiliary_indices]
+    room = jnp.floor(credit + unmerged.astype(jnp.float32) - cfg.rho_floor * cfg.num_tokens)
+    total = jnp.clip(room, 0, sum(caps)).astype(jnp.int32)
+    return tuple(
+        jnp.minimum(cap, total * size // sum(sizes)).astype(jnp.int32)
+        for cap, size in zip(caps, sizes, strict=True)
+    )
+
+
 def aux_reduce(
     cfg: DepthCacheConfig,
     tokens: Float[Array, "N D"],
@@ -90,6 +118,7 @@ def aux_reduce(
     excluded: Bool[Array, " N"] | None = None,
     attention: Float[Array, " N"] | None = None,
     previous: Int[Array, " N"] | None = None,
+    wanted: Int[Array, ""] | None = None,
 ) -> Int[Array, " N"]:
     """The wrist view's topology for this frame: identity in Full-View, a uniform merge in Merge.
 
@@ -99,11 +128,14 @@ def aux_reduce(
     With ``cfg.aux_protect``, neither do the patches whose attention exceeds μ + ``attention_std``·σ
     of the view: ``attention`` per patch, or per slot of ``previous``'s topology (the one the view
     was last reduced with), which `spread_attention` takes back to the patches. Both happen only in
-    Merge, so a Full-View frame costs nothing for them on the CPU.
+    Merge, so a Full-View frame costs nothing for them on the CPU. ``wanted``: remove this many
+    instead (`aux_allowance`, at most ⌊``aux_merge_ratio`` · N⌋, which sets the rounds).
     """
     num = tokens.shape[0]
     identity = jnp.arange(num, dtype=jnp.int32)
-    wanted = jnp.full((1,), int(cfg.aux_merge_ratio * num + 1e-4), jnp.int32)
+    if wanted is None:
+        wanted = int(cfg.aux_merge_ratio * num + 1e-4)
+    wanted = jnp.reshape(jnp.asarray(wanted, jnp.int32), (1,))
     excluded = jnp.zeros((num,), bool) if excluded is None else excluded
 
     def merge():

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from depthcache_jax import branch
-from depthcache_jax.auxiliary import aux_reduce, aux_transition
+from depthcache_jax.auxiliary import aux_allowance, aux_reduce, aux_transition
 from depthcache_jax.config import DepthCacheConfig
 from depthcache_jax.depth import edge_strength, patch_depth, robot_patches
 from depthcache_jax.matching import group_tokens, merge_rounds, reduce_views
@@ -118,6 +118,7 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         aux_gripper=jnp.zeros((), jnp.float32),
         aux_assignment=_aux_identity(cfg),
         aux_age=jnp.zeros(() if cfg.aux_reuse else (0,), jnp.int32),
+        token_credit=jnp.zeros(() if cfg.holds_rho_floor else (0,), jnp.float32),
         reinit_count=i32(),
         reinit_score=jnp.zeros((), jnp.float32),
         restore_count=i32(),
@@ -154,6 +155,7 @@ def _restart_warmup(cfg: DepthCacheConfig, state: CacheState) -> CacheState:
         aux_gripper=state.aux_gripper,
         aux_assignment=state.aux_assignment,
         aux_age=state.aux_age,
+        token_credit=state.token_credit,
         restore_count=state.restore_count,
         nonfinite_count=state.nonfinite_count,
         reinit_count=_bump(state.reinit_count),
@@ -359,12 +361,13 @@ def _view_attention(cfg: DepthCacheConfig, frame: Frame, position: int) -> Float
     return jnp.maximum(jnp.nan_to_num(attention, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
 
 
-def _aux_views(cfg: DepthCacheConfig, state: CacheState, frame: Frame, bad, aux_mode):
+def _aux_views(cfg: DepthCacheConfig, state: CacheState, frame: Frame, bad, aux_mode, wanted=None):
     """Every auxiliary view's topology for this frame, and the state's carried wrist topology.
 
     With `aux_reuse`, a Merge frame that follows a Merge frame takes the carried topology (its
     non-finite tokens split out, `sanitize.split_out`) until it has been reused ``aux_reuse``
-    times; otherwise the view is matched afresh (`aux_reduce`).
+    times; otherwise the view is matched afresh (`aux_reduce`), removing ``wanted[k]`` tokens from
+    the k-th auxiliary view where given (`rho_floor`; a reused topology keeps its own count).
 
     Returns:
       ``({position: assignment [N_v]}, state)``.
@@ -374,12 +377,13 @@ def _aux_views(cfg: DepthCacheConfig, state: CacheState, frame: Frame, bad, aux_
         reuse = (state.aux_mode == AUX_MERGE) & (aux_mode == AUX_MERGE)
         reuse = reuse & (state.aux_age < cfg.aux_reuse)
     out, start = {}, 0
-    for position in cfg.auxiliary_indices:
+    wanted = wanted or (None,) * len(cfg.auxiliary_indices)
+    for position, count in zip(cfg.auxiliary_indices, wanted, strict=True):
         num = cfg.views[position].num_patches
         carried = state.aux_assignment[start : start + num] if cfg.carries_aux_topology else None
         attention = _view_attention(cfg, frame, position) if cfg.aux_protect else None
-        fresh = lambda p=position, a=attention, c=carried: aux_reduce(
-            cfg, frame.tokens[p], aux_mode, bad[p], a, c
+        fresh = lambda p=position, a=attention, c=carried, w=count: aux_reduce(
+            cfg, frame.tokens[p], aux_mode, bad[p], a, c, w
         )
         if cfg.aux_reuse:
             out[position] = branch.cond(
@@ -393,6 +397,20 @@ def _aux_views(cfg: DepthCacheConfig, state: CacheState, frame: Frame, bad, aux_
     if cfg.aux_reuse:
         state = state.replace(aux_age=jnp.where(reuse, state.aux_age + 1, 0).astype(jnp.int32))
     return out, state
+
+
+def _kept_without_aux(cfg: DepthCacheConfig, primary: Int[Array, " P"]) -> Int[Array, ""]:
+    """The tokens this frame keeps if no auxiliary view merges: the primary view's groups (each
+    representative is its own entry of ``primary``) and every other view's patches."""
+    groups = jnp.sum(primary == jnp.arange(primary.shape[0], dtype=primary.dtype))
+    return (groups + cfg.num_tokens - primary.shape[0]).astype(jnp.int32)
+
+
+def _credit(cfg: DepthCacheConfig, credit: Float[Array, ""], kept: Int[Array, ""]):
+    """`CacheState.token_credit` after a frame that kept ``kept`` tokens (saturating at ±2^24 so
+    an endless session never reaches inf)."""
+    credit = credit + kept.astype(jnp.float32) - cfg.rho_floor * cfg.num_tokens
+    return jnp.clip(credit, -(2.0**24), 2.0**24).astype(jnp.float32)
 
 
 def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduced, CacheState]:
@@ -434,21 +452,26 @@ def step(cfg: DepthCacheConfig, state: CacheState, frame: Frame) -> tuple[Reduce
         aux_mode, aux_gripper = aux_transition(
             cfg, state.aux_mode, state.aux_gripper, frame.actions
         )
-    aux = {}
+    # The carried topology keeps excluded patches in their groups (`sanitize.rejoin`); this
+    # frame's output takes them out.
+    primary = split_out(state.assignment, excluded)[0]
+    aux, wanted = {}, None
+    if cfg.holds_rho_floor:
+        wanted = aux_allowance(cfg, state.token_credit, _kept_without_aux(cfg, primary))
     if cfg.use_auxiliary:
-        aux, state = _aux_views(cfg, state, frame, bad, aux_mode)
+        aux, state = _aux_views(cfg, state, frame, bad, aux_mode, wanted)
     assignments = []
     for position, spec in enumerate(cfg.views):
         if position == index:
-            # The carried topology keeps excluded patches in their groups (`sanitize.rejoin`);
-            # this frame's output takes them out.
-            assignments.append(split_out(state.assignment, excluded)[0])
+            assignments.append(primary)
         else:
             assignments.append(aux.get(position, jnp.arange(spec.num_patches, dtype=jnp.int32)))
     # The wrist in Full-View is scattered like any view: passing it through under a
     # `branch.cond` (`reduce_views`' identity path) measured no faster here (docs/step-cost.md).
     reduced = reduce_views(tokens, tuple(assignments), num_nonfinite=num_bad)
     reduced = _replace_nonfinite(reduced, bad, fill)
+    if cfg.holds_rho_floor:
+        state = state.replace(token_credit=_credit(cfg, state.token_credit, reduced.num_tokens))
     state = state.replace(
         aux_mode=aux_mode,
         aux_gripper=aux_gripper,

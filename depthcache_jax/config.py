@@ -289,6 +289,13 @@ class DepthCacheConfig:
         ⌊``aux_merge_ratio``·N⌋, taken from the other patches, so ρ is unchanged. [gap] True: the
         paper does not give the wrist reduction; chosen by the calibration's stage-2 rule on the
         calibration seeds (docs/paper-gaps.md). False is the uniform merge over the whole view.
+      rho_floor: the least episode-mean ρ (kept share of all views' tokens over the calls since
+        `init`) that the wrist's Merge state may take the episode to. A Merge frame then removes
+        ⌊``aux_merge_ratio``·N⌋ wrist tokens at most, and fewer where more would leave the running
+        mean below the floor (`auxiliary.aux_allowance`; the running surplus is
+        `CacheState.token_credit`). [ours] None: the paper's fixed Merge ratio. A long episode's
+        primary view spends more of its calls merged, so at a fixed ratio it runs at a lower ρ than
+        a short one; the floor holds each episode near one ρ instead (docs/paper-gaps.md).
       aux_reuse: in Merge, reuse the wrist topology matched on an earlier Merge frame for up to
         this many following Merge frames before matching afresh (issue 36: a Merge frame then
         costs a gather, not a bipartite matching). The reused groups average this frame's tokens
@@ -335,6 +342,7 @@ class DepthCacheConfig:
     aux_merge_ratio: float = 0.6
     aux_full_when_slow: bool = False
     aux_protect: bool = True
+    rho_floor: float | None = None
     aux_reuse: int = 0
     robot_filter: bool = True
     robot_split: bool = True
@@ -360,6 +368,8 @@ class DepthCacheConfig:
         unit = ("r_min", "r_max", "uniform_ratio", "aux_merge_ratio", "restore_fraction")
         unit += ("robot_patch_fraction",)
         floats = {name: check_float(owner, name, getattr(self, name), 0.0, 1.0) for name in unit}
+        if self.rho_floor is not None:
+            floats["rho_floor"] = check_float(owner, "rho_floor", self.rho_floor, 0.0, 1.0)
         for name in ("min_valid_fraction", "change_valid_fraction"):
             floats[name] = check_float(owner, name, getattr(self, name), 0.0, 1.0, low_open=True)
         # Thresholds in metres (or a relative jump): > 0; inf means "never". A component is
@@ -459,6 +469,11 @@ class DepthCacheConfig:
         rounds = max(1, math.ceil(-math.log2(1.0 - share))) if share > 0 else 1
         # Protected patches leave the others a larger share to lose: one round more.
         return rounds + int(self.aux_protect)
+
+    @property
+    def holds_rho_floor(self) -> bool:
+        """Whether the wrist's Merge count follows `rho_floor` (the state then carries the credit)."""
+        return self.rho_floor is not None and self.use_auxiliary and bool(self.auxiliary_indices)
 
     @property
     def carries_aux_topology(self) -> bool:

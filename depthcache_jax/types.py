@@ -133,6 +133,11 @@ class CacheState:
         view (view-local representatives; the identity in Full-View). The next frame's attention
         arrives in its slots; ``aux_protect`` spreads it back over the patches. Empty (``[0]``)
         unless ``aux_protect`` is on.
+      aux_age: int32 scalar, how many Merge frames in a row have reused the carried wrist topology
+        (`aux_reuse`; empty (``[0]``) when it is off).
+      token_credit: float32 scalar, Σ (kept − ``rho_floor`` · N) over the calls since `init`: how
+        far the episode's kept tokens run above the floor (`auxiliary.aux_allowance`). Empty
+        (``[0]``) unless ``rho_floor`` is set.
       reinit_count: int32 scalar, re-initializations so far (saturating; diagnostics).
       reinit_score: float32 scalar, eq. (4)'s left side on the last merging frame (0 in warmup and
         with ``use_reinit`` off; diagnostics, `depthcache_jax.diagnostics`).
@@ -164,6 +169,7 @@ class CacheState:
     aux_gripper: jax.Array
     aux_assignment: jax.Array
     aux_age: jax.Array
+    token_credit: jax.Array
     reinit_count: jax.Array
     reinit_score: jax.Array
     restore_count: jax.Array

@@ -92,10 +92,14 @@ def step_functions(old: bool, variants: tuple[str, ...] = ()) -> dict:
 
 
 def _to_frozen(state):
-    """A live state as the frozen step carries it: without the wrist topology and its age (state
-    the frozen step predates; empty leaves, batched or not)."""
-    empty = lambda x: jnp.zeros(x.shape[:-1] + (0,) if x.ndim else (0,), jnp.int32)  # noqa: E731
-    return state.replace(aux_assignment=empty(state.aux_assignment), aux_age=empty(state.aux_age))
+    """A live state as the frozen step carries it: without the wrist topology, its age and the
+    token credit (state the frozen step predates; empty leaves, batched or not)."""
+    empty = lambda x: jnp.zeros(x.shape[:-1] + (0,) if x.ndim else (0,), x.dtype)  # noqa: E731
+    return state.replace(
+        aux_assignment=empty(state.aux_assignment),
+        aux_age=empty(state.aux_age),
+        token_credit=empty(state.token_credit),
+    )
 
 
 def _adapt(fn):

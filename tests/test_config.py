@@ -126,6 +126,7 @@ BAD_VALUES = {
     "aux_full_when_slow": [0],
     "aux_protect": [1, "False"],
     "aux_reuse": [-1, 1.5, None],
+    "rho_floor": [-0.1, 1.5, "0.7", float("nan")],
 }
 
 

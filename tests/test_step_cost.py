@@ -75,8 +75,8 @@ def assert_bit_identical(got, want, what=""):
 
 
 #: State fields the frozen step predates: the wrist's carried topology and its age (`aux_protect`,
-#: issue 35; `aux_reuse`, issue 36).
-NEW_FIELDS = ("aux_assignment", "aux_age")
+#: issue 35; `aux_reuse`, issue 36) and the token credit (`rho_floor`, issue 35).
+NEW_FIELDS = ("aux_assignment", "aux_age", "token_credit")
 
 
 def frozen_fields(state) -> dict:

@@ -87,6 +87,7 @@ def init(cfg: DepthCacheConfig) -> CacheState:
         # `aux_protect`); the comparison skips it (tests/test_step_cost.py, NEW_FIELDS).
         aux_assignment=jnp.zeros((0,), jnp.int32),
         aux_age=jnp.zeros((0,), jnp.int32),
+        token_credit=jnp.zeros((0,), jnp.float32),
         reinit_count=i32(),
         reinit_score=jnp.zeros((), jnp.float32),
         restore_count=i32(),
