@@ -503,9 +503,10 @@ ABLATIONS: dict[str, dict] = {
 #: ``balanced``: the split of calibration stage 3 (docs/paper-gaps.md). The defaults follow the
 #: paper's split, the primary view to Table III's 0.88 and the wrist the rest of the way to 0.68;
 #: this one takes more from the primary view (every region at one ratio, 0.8, past the paper's
-#: r_max of 0.7) and less from the wrist (0.35 in Merge), at about the same total ρ.
+#: r_max of 0.7) and less from the wrist (at most 0.45 in Merge, and only as much as keeps the
+#: episode's running ρ at 0.68, `rho_floor`), at about the same total ρ on every task.
 PRESETS: dict[str, dict] = {
-    "balanced": {"r_min": 0.8, "r_max": 0.8, "aux_merge_ratio": 0.35},
+    "balanced": {"r_min": 0.8, "r_max": 0.8, "aux_merge_ratio": 0.45, "rho_floor": 0.68},
 }
 
 

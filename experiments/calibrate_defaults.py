@@ -17,7 +17,10 @@ with it how hard the wrist must be merged to reach 0.68. Stage 3's points move r
 wrist to the primary view through the two gap values that set the split, ``r_min`` and
 ``aux_merge_ratio``, and past them ``r_max`` (the paper's 0.7 unless a point gives it). Objective 2
 alone then chooses among them and the stage-2 choice, by the same rule (`choose_wrist`). Its choice is reported as
-``chosen_split``, apart from ``chosen``: it gives up objective 1, so it is not a default.
+``chosen_split``, apart from ``chosen``: it gives up objective 1, so it is not a default. A fourth
+value of a point sets ``rho_floor`` (the episode's running ρ that the wrist's Merge count holds).
+``--choose DIR,...`` applies the same rule to `eval_success` runs on the calibration seeds (probes
+with more seeds a task than the stage's), running nothing.
 
 Stage 0 (``--compare``, run last) compares the ways of keeping the robot's own arm out of
 eq. (3) and eq. (4) at the current defaults, without the wrist pipeline (`COMPARE`: the paper's literal detectors, robot
@@ -43,6 +46,7 @@ import argparse
 import json
 import os
 import pathlib
+import shlex
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -112,8 +116,16 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--split",
         default="",
-        help="stage 3 points r_min:aux_merge_ratio[:r_max],... (the wrist's stage-2 thresholds and "
-        "switches kept; r_max the paper's 0.7 unless given); empty: no stage 3",
+        help="stage 3 points r_min:aux_merge_ratio[:r_max[:rho_floor]],... (the wrist's stage-2 "
+        "thresholds and switches kept; r_max the paper's 0.7 and no rho_floor unless given); "
+        "empty: no stage 3",
+    )
+    parser.add_argument(
+        "--choose",
+        default="",
+        metavar="DIR,...",
+        help="run nothing: the rule's choice (`choose_wrist`) among eval_success runs, each DIR one "
+        "compressor on every task of the calibration seeds (e.g. probes with more seeds a task)",
     )
     parser.add_argument(
         "--resume",
@@ -123,6 +135,11 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results" / "calibration"))
     args = parser.parse_args(argv)
+    if args.choose:
+        points = [eval_point(pathlib.Path(d)) for d in args.choose.split(",")]
+        chosen = choose_wrist(points)
+        print(json.dumps({"chosen": chosen["directory"], "settings": chosen["settings"]}))
+        return chosen
     if args.seed == 0:
         parser.error("--seed 0 gives the evaluation seeds; calibrate on others")
     args.out = pathlib.Path(args.out)
@@ -184,9 +201,11 @@ def split_stage(result: dict, spec: str, measure) -> None:
     base = dict(result["chosen"])
     for item in spec.split(","):
         values = [float(v) for v in item.split(":")]
-        if len(values) not in (2, 3):
-            raise ValueError(f"--split point {item!r}: expected r_min:aux_merge_ratio[:r_max]")
-        settings = dict(zip(("r_min", "aux_merge_ratio", "r_max"), values))
+        if len(values) not in (2, 3, 4):
+            raise ValueError(
+                f"--split point {item!r}: expected r_min:aux_merge_ratio[:r_max[:rho_floor]]"
+            )
+        settings = dict(zip(("r_min", "aux_merge_ratio", "r_max", "rho_floor"), values))
         measure("stage3", "depthcache", base | settings)
     paper = [p for p in result["stage2"] if p["settings"] == base]
     chosen = choose_wrist(result["stage3"] + paper)
@@ -203,6 +222,32 @@ def choose_wrist(points: list[dict]) -> dict:
     if not near:
         return min(points, key=gap)
     return max(near, key=lambda p: (mean(p["success"].values()), -gap(p)))
+
+
+def eval_point(directory: pathlib.Path) -> dict:
+    """One `eval_success` run's point (its one compressor on every task of ``TASKS``), read from
+    its per-task JSON files; refuses evaluation seeds and runs of another shape."""
+    rows, settings = {}, None
+    for task in TASKS.split(","):
+        files = sorted(directory.glob(f"eval_success_{task}_*.json"))
+        if len(files) != 1:
+            raise SystemExit(f"--choose {directory}: expected one eval_success_{task}_*.json")
+        run = json.loads(files[0].read_text())
+        words = shlex.split(run["command"])
+        seed = words[words.index("--seed") + 1] if "--seed" in words else "0"  # its default
+        if int(seed) == 0:
+            raise SystemExit(f"--choose {directory}: {task} ran on the evaluation seeds")
+        (name, row), *others = run["results"].items()
+        if others:
+            raise SystemExit(f"--choose {directory}: {task} holds several compressors")
+        rows[task], settings = row, row.get("overrides", {})
+    return {
+        "directory": str(directory),
+        "compressor": name,
+        "settings": settings,
+        "rho": {t: r["retention_rho"] for t, r in rows.items()},
+        "success": {t: r["success_rate"] for t, r in rows.items()},
+    }
 
 
 def earlier_points(args) -> dict:

@@ -74,8 +74,8 @@ def test_split_stage_moves_r_max_only_where_a_point_gives_it_and_rejects_other_s
     calibrate.split_stage(result, "0.7:0.45,0.9:0.3:0.9", measure)
     assert seen[0] == {"r_min": 0.7, "aux_merge_ratio": 0.45, "aux_protect": True}
     assert seen[1] == {"r_min": 0.9, "aux_merge_ratio": 0.3, "r_max": 0.9, "aux_protect": True}
-    for bad in ("0.7", "0.7:0.45:0.9:1"):
-        with pytest.raises(ValueError, match=f"{bad!r}.*r_min:aux_merge_ratio\\[:r_max\\]"):
+    for bad in ("0.7", "0.7:0.45:0.9:0.68:1"):
+        with pytest.raises(ValueError, match=f"{bad!r}.*r_min:aux_merge_ratio\\[:r_max"):
             calibrate.split_stage(result, bad, measure)
 
 
@@ -92,3 +92,53 @@ def test_earlier_points_reads_files_written_before_stage_three(calibrate, tmp_pa
     assert list(done.values()) == [old["stage2"][0] | {"measured_by": "earlier"}]
     with pytest.raises(SystemExit, match="other seeds"):
         calibrate.earlier_points(types.SimpleNamespace(resume=[str(path)], seed=7, seeds=32))
+
+
+def test_split_stage_takes_a_rho_floor_as_the_fourth_value(calibrate):
+    _, result = after_stage_two()
+    seen = []
+
+    def measure(stage, name, settings):
+        seen.append(settings)
+        result[stage].append(point(settings, 0.68, (1, 1, 1, 1)))
+
+    calibrate.split_stage(result, "0.8:0.45:0.8:0.68", measure)
+    assert seen == [
+        {
+            "r_min": 0.8,
+            "aux_merge_ratio": 0.45,
+            "r_max": 0.8,
+            "rho_floor": 0.68,
+            "aux_protect": True,
+        }
+    ]
+
+
+def _eval_run(directory, seed_flag, rhos, rates, settings):
+    """eval_success's per-task files of one compressor (only the fields `eval_point` reads)."""
+    import json
+
+    directory.mkdir()
+    for task, rho, rate in zip(("pick_place", "stack", "sort", "perturb"), rhos, rates):
+        row = {"retention_rho": rho, "success_rate": rate, "overrides": settings}
+        run = {"command": f"python eval_success.py {seed_flag} --seeds 32", "results": {"dc": row}}
+        (directory / f"eval_success_{task}_cpu.json").write_text(json.dumps(run))
+
+
+def test_choose_reads_eval_runs_and_applies_the_rule_but_refuses_evaluation_seeds(
+    calibrate, tmp_path
+):
+    """Three made-up probes: ``far`` succeeds most but sits 0.05 from 0.68; ``near`` and ``tie``
+    tie on success within the band, and ``near`` is the closer to 0.68."""
+    _eval_run(tmp_path / "far", "--seed 7", [0.73] * 4, [1, 1, 1, 1], {"a": 1})
+    _eval_run(tmp_path / "tie", "--seed 7", [0.69] * 4, [1, 0.75, 1, 1], {"a": 2})
+    _eval_run(tmp_path / "near", "--seed 7", [0.68, 0.69, 0.68, 0.67], [1, 1, 0.75, 1], {"a": 3})
+    dirs = ",".join(str(tmp_path / d) for d in ("far", "tie", "near"))
+    chosen = calibrate.main(["--choose", dirs])
+    assert chosen["directory"] == str(tmp_path / "near") and chosen["settings"] == {"a": 3}
+    assert chosen["rho"]["pick_place"] == 0.68 and chosen["success"]["sort"] == 0.75
+    _eval_run(tmp_path / "held_out", "--seed 0", [0.68] * 4, [1] * 4, {})
+    _eval_run(tmp_path / "default_seed", "", [0.68] * 4, [1] * 4, {})
+    for name in ("held_out", "default_seed"):
+        with pytest.raises(SystemExit, match="evaluation seeds"):
+            calibrate.main(["--choose", str(tmp_path / name)])

@@ -76,9 +76,10 @@ def test_ablations_flip_exactly_one_switch():
 def test_balanced_preset_takes_one_ratio_at_every_depth_and_a_lighter_wrist():
     base, balanced = dc.DepthCacheConfig(), dc.preset("balanced")
     diff = {f for f in base.__dataclass_fields__ if getattr(base, f) != getattr(balanced, f)}
-    assert diff == {"r_min", "r_max", "aux_merge_ratio"}
+    assert diff == {"r_min", "r_max", "aux_merge_ratio", "rho_floor"}
     assert balanced.r_min == balanced.r_max == 0.8 > base.r_max  # one ratio: eq. (1) is flat
-    assert balanced.aux_merge_ratio == 0.35 < base.aux_merge_ratio
+    assert balanced.aux_merge_ratio == 0.45 < base.aux_merge_ratio
+    assert balanced.rho_floor == 0.68 and base.rho_floor is None
     # Applied over its base: the fields it does not name keep the base's values.
     assert dc.preset("balanced", base.replace(edge_threshold=0.5)).edge_threshold == 0.5
     with pytest.raises(KeyError, match="unknown preset 'fast'; known: \\['balanced'\\]"):
