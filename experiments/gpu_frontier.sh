@@ -5,8 +5,10 @@
 # turn (the second policy's compiles come from the shared cache). Each process rewrites its files
 # after every point and stops starting points after its budget, so whatever ran comes back.
 #   run(command="bash experiments/gpu_frontier.sh <commit>", carry=[".whl"], timeout_s=600)
-# Environment: DEPTHCACHE (depthcache_balanced), RHOS (0.8,0.6,0.5), AUX (0.2,0.5), RMAX (0.6,0.9),
-# SEEDS (128), BUDGET_S (500, per process, both policies together).
+# DepthCache's points are its preset at other ρ floors (`sweep_success --sweeps floor`: the wrist's
+# Merge cap raised to 0.9, so the floor alone sets ρ).
+# Environment: DEPTHCACHE (depthcache_balanced), RHOS (0.8,0.6,0.5), FLOORS (0.8,0.6,0.5), SEEDS
+# (128), BUDGET_S (500, per process, both policies together).
 # Writes $OUT/frontier.tar (one folder per process and policy: sweep_success_<gpu>.{json,md}) and
 # $OUT/gpu_frontier.log; `sweep_success --merge` makes one table of them.
 set -uo pipefail
@@ -31,7 +33,7 @@ part() {  # part <name> <sweep_success flags...>: both policies, one after the o
     say "$name/$policy: exit $?"
   done
 }
-part depthcache --sweeps aux,r_max --aux-ratios "${AUX:-0.2,0.5}" --r-max "${RMAX:-0.6,0.9}" &
+part depthcache --sweeps floor --rho-floors "${FLOORS:-0.8,0.6,0.5}" &
 part tome --sweeps curve --no-references --curve-compressors tome_uniform --r-max= --aux-ratios= &
 part random --sweeps curve --no-references --curve-compressors random --r-max= --aux-ratios= &
 wait

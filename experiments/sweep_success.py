@@ -11,6 +11,8 @@ Sweeps (``--sweeps``, any of):
 - ``r_max``: DepthCache with r_max ∈ ``--r-max`` (r_min clipped to ≤ r_max): success and ρ;
 - ``aux``: DepthCache with the wrist view's Merge ratio ``aux_merge_ratio`` ∈ ``--aux-ratios``
   (the curve includes these too: with r_max they are DepthCache's points on the ρ frontier);
+- ``floor``: DepthCache with ``rho_floor`` ∈ ``--rho-floors`` and the wrist's Merge cap raised to
+  ``--floor-cap``, so that the floor alone sets the episode's ρ (the curve includes these too);
 - ``eta``: DepthCache with η = 1/W ∈ ``--etas`` (``merge_window`` W = round(1/η)): success, ρ
   and the chunk-to-chunk action change (`eval_success.chunk_change`);
 - ``reinit``: DepthCache with ``reinit_change`` ∈ absolute (the paper), increase, unoccluded:
@@ -57,7 +59,7 @@ from common import device_tag, run_record, write_results  # noqa: E402
 from depthcache_jax import compressors, mappings, progress, rollout, sharding, sim  # noqa: E402
 from depthcache_jax.cli import fit_compressor, resolve_loop, shared_checkpoint  # noqa: E402
 
-SWEEPS = ("curve", "r_max", "aux", "eta", "reinit")
+SWEEPS = ("curve", "r_max", "aux", "floor", "eta", "reinit")
 REINIT_CHANGES = ("absolute", "increase", "unoccluded")
 
 
@@ -85,6 +87,8 @@ def plan(
     aux_ratios=(),
     depthcache: str = "depthcache",
     references: bool = True,
+    floors=(),
+    floor_cap: float = 0.9,
 ) -> list[Point]:
     """The points of ``sweeps`` in run order, each evaluated once (a point two sweeps share, e.g.
     DepthCache at an r_max of the curve, is listed under the first). DepthCache's points use the
@@ -122,6 +126,10 @@ def plan(
         if sweep in ("curve", "aux"):
             for ratio in aux_ratios:
                 add(Point("aux", depthcache, (("aux_merge_ratio", float(ratio)),)))
+        if sweep in ("curve", "floor"):
+            for floor in floors:
+                settings = (("aux_merge_ratio", float(floor_cap)), ("rho_floor", float(floor)))
+                add(Point("floor", depthcache, settings))
         if sweep == "eta":
             for eta in etas:
                 add(Point("eta", depthcache, (("merge_window", max(1, round(1.0 / eta))),)))
@@ -279,6 +287,8 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
     parser.add_argument("--rhos", default="1.0,0.9,0.8,0.7,0.6,0.5,0.4,0.3")
     parser.add_argument("--r-max", default="0.3,0.5,0.7,0.9")
     parser.add_argument("--aux-ratios", default="0.3,0.45,0.75,0.9")
+    parser.add_argument("--rho-floors", default="", help="e.g. 0.8,0.6,0.5 (none by default)")
+    parser.add_argument("--floor-cap", type=float, default=0.9)
     parser.add_argument("--etas", default="0.05,0.1,0.2,0.5,1.0")
     parser.add_argument("--curve-compressors", default="tome_uniform,random,pool2x2,fastv")
     parser.add_argument(
@@ -333,6 +343,8 @@ def main(argv=None, evaluate_tasks=eval_success.evaluate_tasks) -> dict:
         aux_ratios=floats(args.aux_ratios),
         depthcache=args.depthcache,
         references=not args.no_references,
+        floors=floats(args.rho_floors),
+        floor_cap=args.floor_cap,
     )
     start = time.perf_counter()
     device = jax.devices()[0]

@@ -71,6 +71,12 @@ def test_plan_points_of_a_preset_start_from_its_config(sweep):
     assert (cfg.r_min, cfg.r_max, cfg.aux_merge_ratio) == (0.8, 0.8, 0.2)
     alone = sweep.plan(["curve"], [0.5], [], [], ["random"], references=False)
     assert [p.label for p in alone] == ["random (retention=0.5)"]
+    floors = sweep.plan(
+        ["floor"], [], [], [], [], depthcache="depthcache_balanced", floors=[0.6], floor_cap=0.8
+    )
+    assert [p.label for p in floors] == ["depthcache_balanced (aux_merge_ratio=0.8, rho_floor=0.6)"]
+    cfg = sweep.loop_config(base, model, floors[0], execute=5).compressor.config
+    assert (cfg.r_min, cfg.aux_merge_ratio, cfg.rho_floor) == (0.8, 0.8, 0.6)
 
 
 def test_every_point_evaluates_its_own_config(sweep, tmp_path):
