@@ -83,11 +83,15 @@ def spread_attention(
     return attention[previous] / size[previous]
 
 
+def aux_merge_count(cfg: DepthCacheConfig, num: int) -> int:
+    """A view of ``num`` patches' Merge count at ``aux_merge_ratio``: ⌊ratio · num⌋ (a hair of
+    slack so that e.g. 0.35 · 20 is 7, not 6)."""
+    return int(cfg.aux_merge_ratio * num + 1e-4)
+
+
 def aux_merge_counts(cfg: DepthCacheConfig) -> tuple[int, ...]:
-    """Each auxiliary view's Merge count at ``aux_merge_ratio``: ⌊ratio · N_v⌋, view by view."""
-    return tuple(
-        int(cfg.aux_merge_ratio * cfg.views[i].num_patches + 1e-4) for i in cfg.auxiliary_indices
-    )
+    """Each auxiliary view's Merge count at ``aux_merge_ratio``, view by view."""
+    return tuple(aux_merge_count(cfg, cfg.views[i].num_patches) for i in cfg.auxiliary_indices)
 
 
 def aux_allowance(
@@ -134,7 +138,7 @@ def aux_reduce(
     num = tokens.shape[0]
     identity = jnp.arange(num, dtype=jnp.int32)
     if wanted is None:
-        wanted = int(cfg.aux_merge_ratio * num + 1e-4)
+        wanted = aux_merge_count(cfg, num)
     wanted = jnp.reshape(jnp.asarray(wanted, jnp.int32), (1,))
     excluded = jnp.zeros((num,), bool) if excluded is None else excluded
 

@@ -63,13 +63,20 @@ def test_split_stage_measures_each_point_over_stage_twos_choice_and_may_keep_it(
     assert result["chosen_split"] == paper
 
 
-def test_split_stage_moves_r_max_only_where_a_point_gives_it_and_rejects_other_shapes(calibrate):
-    _, result = after_stage_two()
-    seen = []
+def recording(result, seen):
+    """A stand-in for `measure`: notes each point's settings and records it at ρ 0.68, all won."""
 
     def measure(stage, name, settings):
         seen.append(settings)
         result[stage].append(point(settings, 0.68, (1, 1, 1, 1)))
+
+    return measure
+
+
+def test_split_stage_moves_r_max_only_where_a_point_gives_it_and_rejects_other_shapes(calibrate):
+    _, result = after_stage_two()
+    seen = []
+    measure = recording(result, seen)
 
     calibrate.split_stage(result, "0.7:0.45,0.9:0.3:0.9", measure)
     assert seen[0] == {"r_min": 0.7, "aux_merge_ratio": 0.45, "aux_protect": True}
@@ -97,10 +104,7 @@ def test_earlier_points_reads_files_written_before_stage_three(calibrate, tmp_pa
 def test_split_stage_takes_a_rho_floor_as_the_fourth_value(calibrate):
     _, result = after_stage_two()
     seen = []
-
-    def measure(stage, name, settings):
-        seen.append(settings)
-        result[stage].append(point(settings, 0.68, (1, 1, 1, 1)))
+    measure = recording(result, seen)
 
     calibrate.split_stage(result, "0.8:0.45:0.8:0.68", measure)
     assert seen == [
