@@ -128,6 +128,12 @@ def main(argv=None) -> dict:
         "compressor on every task of the calibration seeds (e.g. probes with more seeds a task)",
     )
     parser.add_argument(
+        "--target-rho",
+        type=float,
+        default=TARGET_FULL,
+        help="--choose's operating point (Table I's 0.68; e.g. 0.6 for a frontier point below it)",
+    )
+    parser.add_argument(
         "--resume",
         action="append",
         default=[],
@@ -135,9 +141,11 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results" / "calibration"))
     args = parser.parse_args(argv)
+    if not 0.0 < args.target_rho <= 1.0:
+        parser.error(f"--target-rho: expected a ρ in (0, 1], got {args.target_rho}")
     if args.choose:
         points = [eval_point(pathlib.Path(d)) for d in args.choose.split(",")]
-        chosen = choose_wrist(points)
+        chosen = choose_wrist(points, args.target_rho)
         print(json.dumps({"chosen": chosen["directory"], "settings": chosen["settings"]}))
         return chosen
     if args.seed == 0:
@@ -212,12 +220,12 @@ def split_stage(result: dict, spec: str, measure) -> None:
     result["chosen_split"] = chosen["settings"]
 
 
-def choose_wrist(points: list[dict]) -> dict:
-    """Stage 2's choice: among the points whose mean ρ is within `RHO_BAND` of Table I's 0.68,
-    the one with the highest mean success on the calibration seeds (the wrist settings that reach
-    the paper's operating point, differing only in how; never the evaluation seeds); the closest
-    to 0.68 when none is within the band."""
-    gap = lambda p: abs(mean(p["rho"].values()) - TARGET_FULL)  # noqa: E731
+def choose_wrist(points: list[dict], target: float = TARGET_FULL) -> dict:
+    """Stage 2's choice: among the points whose mean ρ is within `RHO_BAND` of ``target`` (Table
+    I's 0.68 unless given), the one with the highest mean success on the calibration seeds (the
+    wrist settings that reach the operating point, differing only in how; never the evaluation
+    seeds); the closest to ``target`` when none is within the band."""
+    gap = lambda p: abs(mean(p["rho"].values()) - target)  # noqa: E731
     near = [p for p in points if gap(p) <= RHO_BAND]
     if not near:
         return min(points, key=gap)

@@ -141,6 +141,11 @@ def test_choose_reads_eval_runs_and_applies_the_rule_but_refuses_evaluation_seed
     chosen = calibrate.main(["--choose", dirs])
     assert chosen["directory"] == str(tmp_path / "near") and chosen["settings"] == {"a": 3}
     assert chosen["rho"]["pick_place"] == 0.68 and chosen["success"]["sort"] == 0.75
+    # at an operating point of 0.73 only ``far`` is within 0.02: it is chosen
+    chosen = calibrate.main(["--choose", dirs, "--target-rho", "0.73"])
+    assert chosen["directory"] == str(tmp_path / "far")
+    with pytest.raises(SystemExit):
+        calibrate.main(["--choose", dirs, "--target-rho", "1.5"])
     _eval_run(tmp_path / "held_out", "--seed 0", [0.68] * 4, [1] * 4, {})
     _eval_run(tmp_path / "default_seed", "", [0.68] * 4, [1] * 4, {})
     for name in ("held_out", "default_seed"):
