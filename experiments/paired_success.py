@@ -1,0 +1,196 @@
+"""Seed-by-seed comparison of `eval_success` runs on the same seeds: per task, the seeds one
+compressor lost and won against another, and the exact two-sided McNemar test on them.
+
+Two runs with the same ``--seeds`` and ``--seed`` play the same episodes (episode 0 of seed i in
+both), so their outcomes pair. A success rate's Wilson interval ignores that pairing. Here the
+seeds both compressors succeed on, or both fail on, drop out. Of the k seeds where they differ,
+"no difference" means each went either way with chance 1/2, and the p-value is the two-sided
+binomial(k, 1/2) tail of the smaller count (McNemar's exact test). A gap of three seeds at 128 a
+task, with a success near the ceiling, is then read against the seeds that actually differ.
+
+A column is one compressor of one run (``DIR`` = an `eval_success --out` folder). ``DIR@a+b``
+keeps only compressors ``a`` and ``b`` of that run; a name held by two runs is an error, so say
+which run's to keep. ``--reference`` is compared with every other column; ``--focus`` (optional)
+with every column too, for "is DepthCache ahead of ToMe" on the same seeds.
+
+Usage::
+
+    python experiments/paired_success.py \\
+        --runs experiments/results/heldout_cpu_128/policy_cpu@identity,experiments/results/heldout_cpu_128/policy_cpu_floor \\
+        --reference identity --focus depthcache --out experiments/results/heldout_cpu_128/paired/policy_cpu
+
+Writes ``paired_success.{json,md}`` under ``--out``, with command, commit, device and date, and the
+command, commit and device of every run it read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import re
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common import run_record, write_results  # noqa: E402
+
+TASKS = ("pick_place", "stack", "sort", "perturb")
+
+
+def mcnemar_exact(lost: int, won: int) -> float:
+    """The exact two-sided McNemar p-value of ``lost`` against ``won`` discordant pairs:
+    ``min(1, 2 · P[X ≤ min(lost, won)])`` for X ~ binomial(lost + won, 1/2); 1 with none.
+
+    >>> round(mcnemar_exact(4, 1), 3)
+    0.375
+    """
+    k = lost + won
+    if k == 0:
+        return 1.0
+    tail = sum(math.comb(k, j) for j in range(min(lost, won) + 1))
+    return min(1.0, 2.0 * tail / 2**k)
+
+
+def paired(reference: list[bool], other: list[bool]) -> dict:
+    """``other`` against ``reference`` seed by seed: its successes, the seeds it ``lost`` (the
+    reference succeeded, it failed), those it ``won``, and `mcnemar_exact` of the two."""
+    if len(reference) != len(other):
+        raise ValueError(f"paired: {len(reference)} reference seeds against {len(other)}")
+    lost = sum(r and not o for r, o in zip(reference, other))
+    won = sum(o and not r for r, o in zip(reference, other))
+    return {"successes": sum(other), "lost": lost, "won": won, "p": mcnemar_exact(lost, won)}
+
+
+def seed_key(record: dict) -> tuple[int, int]:
+    """(seeds, seed) of an eval_success file: its ``--seed`` from the command (default 0)."""
+    found = re.search(r"--seed[= ](\d+)", record["command"])
+    seeds = {result["seeds"] for result in record["results"].values()}
+    if len(seeds) != 1:
+        raise SystemExit(f"{record['command']}: several seed counts {sorted(seeds)}")
+    return seeds.pop(), int(found.group(1)) if found else 0
+
+
+def outcomes(result: dict, where: str) -> list[bool]:
+    """Per seed, whether episode 0 succeeded: a completion time is recorded exactly then
+    (checked against the file's own ``successes``)."""
+    success = [c is not None for c in result["completion_s_all"]]
+    if sum(success) != result["successes"]:
+        raise SystemExit(
+            f"{where}: completion_s_all has {sum(success)} successes, "
+            f"successes says {result['successes']}"
+        )
+    return success
+
+
+def load_run(spec: str) -> tuple[str, dict]:
+    """``DIR[@a+b]`` → (DIR, {task: eval_success record}) with only the named compressors."""
+    directory, _, names = spec.partition("@")
+    records = {}
+    for task in TASKS:
+        files = sorted(pathlib.Path(directory).glob(f"eval_success_{task}_*.json"))
+        if len(files) != 1:
+            raise SystemExit(
+                f"--runs {directory}: expected one eval_success_{task}_*.json, found {len(files)}"
+            )
+        record = json.loads(files[0].read_text())
+        if names:
+            missing = set(names.split("+")) - set(record["results"])
+            if missing:
+                raise SystemExit(
+                    f"--runs {spec}: {task} has no {sorted(missing)}; it has "
+                    f"{sorted(record['results'])}"
+                )
+            record["results"] = {n: record["results"][n] for n in names.split("+")}
+        records[task] = record
+    return directory, records
+
+
+def columns(specs: list[str]) -> dict:
+    """name → {task: [bool] per seed, "source": its run}; every column on the same seeds."""
+    table, keys = {}, set()
+    for spec in specs:
+        directory, records = load_run(spec)
+        for task, record in records.items():
+            keys.add(seed_key(record))
+            for name, result in record["results"].items():
+                if name in table and table[name]["source"]["dir"] != directory:
+                    raise SystemExit(
+                        f"--runs: {name!r} is in {table[name]['source']['dir']} and "
+                        f"{directory}; keep one with DIR@name"
+                    )
+                column = table.setdefault(name, {"source": source(directory, record)})
+                column[task] = outcomes(result, f"{directory} {task} {name}")
+    if len(keys) != 1:
+        raise SystemExit(f"--runs: the runs are on different (seeds, seed): {sorted(keys)}")
+    return table
+
+
+def source(directory: str, record: dict) -> dict:
+    """Where a column came from: its folder, command, commit and device."""
+    keys = ("command", "git_commit", "device")
+    return {"dir": directory, **{key: record[key] for key in keys}}
+
+
+def compare(table: dict, against: str) -> dict:
+    """Every other column against column ``against``, per task: `paired`."""
+    if against not in table:
+        raise SystemExit(f"no column {against!r}; the columns are {sorted(table)}")
+    return {
+        name: {task: paired(table[against][task], column[task]) for task in TASKS}
+        for name, column in table.items()
+        if name != against
+    }
+
+
+def markdown(record: dict) -> list[str]:
+    """The result's tables, one per comparison."""
+    lines = ["# Paired success: seed by seed, on the same seeds", ""]
+    lines += [f"- {key}: `{record[key]}`" for key in ("command", "git_commit", "device", "date")]
+    lines += [
+        f"- column `{name}`: `{src['command']}` at `{src['git_commit']}` on {src['device']}"
+        for name, src in record["sources"].items()
+    ]
+    lines += [
+        "",
+        "Each cell: successes of the seeds (−lost / +won against the reference, exact "
+        "two-sided McNemar p over the seeds that differ).",
+        "",
+    ]
+    for against, rows in record["comparisons"].items():
+        lines += [
+            f"## Against `{against}`",
+            "",
+            "| column | " + " | ".join(TASKS) + " |",
+            "|---|" + "---|" * len(TASKS),
+        ]
+        for name, cells in rows.items():
+            text = [
+                f"{c['successes']} (−{c['lost']}/+{c['won']}, p {c['p']:.2g})"
+                for c in (cells[task] for task in TASKS)
+            ]
+            lines.append(f"| {name} | " + " | ".join(text) + " |")
+        lines.append("")
+    return lines
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", required=True, help="DIR[@name+name],... (eval_success --out)")
+    parser.add_argument("--reference", default="identity")
+    parser.add_argument("--focus", default=None, help="a second column to compare with all")
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+    table = columns(args.runs.split(","))
+    against = [args.reference] + ([args.focus] if args.focus else [])
+    record = run_record("paired_success", __file__, argv)
+    record["sources"] = {name: column["source"] for name, column in table.items()}
+    record["comparisons"] = {name: compare(table, name) for name in against}
+    write_results(str(pathlib.Path(args.out) / "paired_success"), record, markdown(record))
+    return record
+
+
+if __name__ == "__main__":
+    main()
