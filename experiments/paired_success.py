@@ -65,12 +65,59 @@ def paired(reference: list[bool], other: list[bool]) -> dict:
 
 
 def seed_key(record: dict) -> tuple[int, int]:
-    """(seeds, seed) of an eval_success file: its ``--seed`` from the command (default 0)."""
+    """(seeds, seed) of a record: its ``seed`` field, else ``--seed`` in its command (default 0)."""
     found = re.search(r"--seed[= ](\d+)", record["command"])
     seeds = {result["seeds"] for result in record["results"].values()}
     if len(seeds) != 1:
         raise SystemExit(f"{record['command']}: several seed counts {sorted(seeds)}")
-    return seeds.pop(), int(found.group(1)) if found else 0
+    seed = record.get("seed", int(found.group(1)) if found else 0)
+    return seeds.pop(), seed
+
+
+def sweep_records(path: pathlib.Path) -> dict:
+    """A `sweep_success` JSON as per-task records like eval_success's: one result per point,
+    named ``compressor:field=value...`` after its settings; ``sources`` names each one's run."""
+    sweep = json.loads(path.read_text())
+    runs = sweep.get("merged_from") or [sweep]
+    records = {}
+    for task in TASKS:
+        record = records[task] = {"command": sweep["command"], "seed": sweep["seed"]}
+        record.update(results={}, sources={})
+        for point in sweep["tasks"][task]:
+            run = runs[point["run"]] if "merged_from" in sweep else sweep
+            name = point["compressor"] + "".join(f":{k}={v}" for k, v in point["settings"].items())
+            record["results"][name] = point["result"]
+            record["sources"][name] = {key: run[key] for key in ("command", "git_commit", "device")}
+    return records
+
+
+def eval_records(directory: pathlib.Path) -> dict:
+    """{task: the eval_success record} of one ``--out`` folder."""
+    records = {}
+    for task in TASKS:
+        files = sorted(directory.glob(f"eval_success_{task}_*.json"))
+        if len(files) != 1:
+            raise SystemExit(
+                f"--runs {directory}: expected one eval_success_{task}_*.json, found {len(files)}"
+            )
+        records[task] = json.loads(files[0].read_text())
+    return records
+
+
+def load_run(spec: str) -> tuple[str, dict]:
+    """``PATH[@a+b]`` → (PATH, {task: record}) with only the named compressors; PATH is an
+    eval_success folder (`eval_records`) or a sweep_success ``.json`` (`sweep_records`)."""
+    path, _, names = spec.partition("@")
+    load = sweep_records if path.endswith(".json") else eval_records
+    records = load(pathlib.Path(path))
+    for task, record in records.items() if names else ():
+        missing = set(names.split("+")) - set(record["results"])
+        if missing:
+            raise SystemExit(
+                f"--runs {spec}: {task} has no {sorted(missing)}; it has {sorted(record['results'])}"
+            )
+        record["results"] = {n: record["results"][n] for n in names.split("+")}
+    return path, records
 
 
 def outcomes(result: dict, where: str) -> list[bool]:
@@ -83,29 +130,6 @@ def outcomes(result: dict, where: str) -> list[bool]:
             f"successes says {result['successes']}"
         )
     return success
-
-
-def load_run(spec: str) -> tuple[str, dict]:
-    """``DIR[@a+b]`` → (DIR, {task: eval_success record}) with only the named compressors."""
-    directory, _, names = spec.partition("@")
-    records = {}
-    for task in TASKS:
-        files = sorted(pathlib.Path(directory).glob(f"eval_success_{task}_*.json"))
-        if len(files) != 1:
-            raise SystemExit(
-                f"--runs {directory}: expected one eval_success_{task}_*.json, found {len(files)}"
-            )
-        record = json.loads(files[0].read_text())
-        if names:
-            missing = set(names.split("+")) - set(record["results"])
-            if missing:
-                raise SystemExit(
-                    f"--runs {spec}: {task} has no {sorted(missing)}; it has "
-                    f"{sorted(record['results'])}"
-                )
-            record["results"] = {n: record["results"][n] for n in names.split("+")}
-        records[task] = record
-    return directory, records
 
 
 def columns(specs: list[str]) -> dict:
@@ -121,17 +145,18 @@ def columns(specs: list[str]) -> dict:
                         f"--runs: {name!r} is in {table[name]['source']['dir']} and "
                         f"{directory}; keep one with DIR@name"
                     )
-                column = table.setdefault(name, {"source": source(directory, record)})
+                column = table.setdefault(name, {"source": source(directory, record, name)})
                 column[task] = outcomes(result, f"{directory} {task} {name}")
     if len(keys) != 1:
         raise SystemExit(f"--runs: the runs are on different (seeds, seed): {sorted(keys)}")
     return table
 
 
-def source(directory: str, record: dict) -> dict:
-    """Where a column came from: its folder, command, commit and device."""
+def source(directory: str, record: dict, name: str) -> dict:
+    """Where column ``name`` came from: its file or folder, command, commit and device."""
     keys = ("command", "git_commit", "device")
-    return {"dir": directory, **{key: record[key] for key in keys}}
+    run = record.get("sources", {}).get(name) or {key: record[key] for key in keys}
+    return {"dir": directory, **run}
 
 
 def compare(table: dict, against: str) -> dict:

@@ -104,3 +104,53 @@ def test_outcomes_refuses_a_file_whose_counts_disagree(paired):
     result = {"successes": 3, "completion_s_all": [1.0, None, 2.0]}
     with pytest.raises(SystemExit, match="has 2 successes, successes says 3"):
         paired.outcomes(result, "x")
+
+
+def test_a_sweep_file_gives_one_column_per_point_with_the_run_that_made_it(paired, tmp_path):
+    runs = [
+        {
+            "command": f"python experiments/sweep_success.py --seed 0 #{i}",
+            "git_commit": f"c{i}",
+            "device": "NVIDIA H200",
+        }
+        for i in range(2)
+    ]
+
+    def point(run, retention, wins):
+        result = {
+            "seeds": 4,
+            "successes": sum(wins),
+            "completion_s_all": [2.0 if w else None for w in wins],
+        }
+        return {
+            "sweep": "curve",
+            "compressor": "tome_uniform",
+            "run": run,
+            "settings": {"retention": retention},
+            "result": result,
+        }
+
+    sweep = {
+        "command": "python experiments/sweep_success.py --merge a,b",
+        "seeds": 4,
+        "seed": 0,
+        "merged_from": runs,
+        "tasks": {t: [point(0, 0.6, [1, 0, 0, 1]), point(1, 0.5, [0, 0, 0, 1])] for t in TASKS},
+    }
+    (tmp_path / "sweep.json").write_text(json.dumps(sweep))
+    run = write_run(tmp_path / "a", {"depthcache": [1, 1, 1, 1]})
+    record = paired.main(
+        [
+            "--runs",
+            f"{run},{tmp_path / 'sweep.json'}",
+            "--reference",
+            "depthcache",
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
+    rows = record["comparisons"]["depthcache"]
+    assert rows["tome_uniform:retention=0.6"]["stack"]["lost"] == 2
+    assert rows["tome_uniform:retention=0.5"]["perturb"]["lost"] == 3
+    assert record["sources"]["tome_uniform:retention=0.5"]["git_commit"] == "c1"
+    assert record["sources"]["tome_uniform:retention=0.6"]["git_commit"] == "c0"
