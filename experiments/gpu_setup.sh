@@ -2,6 +2,7 @@
 #   source experiments/gpu_setup.sh <log name>
 # Makes $OUT, logs to $OUT/<log name>.log with `say` (seconds since the start), installs the
 # carried .whl/ wheels into /tmp/site and exports the environment the drivers run in.
+# Carry the wheels of experiments/gpu_wheels.txt (the tree plus the carry must stay under 64 MiB).
 mkdir -p "$OUT"
 LOG="$OUT/$1.log"
 start=$SECONDS
