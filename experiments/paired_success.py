@@ -8,8 +8,9 @@ seeds both compressors succeed on, or both fail on, drop out. Of the k seeds whe
 binomial(k, 1/2) tail of the smaller count (McNemar's exact test). A gap of three seeds at 128 a
 task, with a success near the ceiling, is then read against the seeds that actually differ.
 
-A column is one compressor of one run (``DIR`` = an `eval_success --out` folder). ``DIR@a+b``
-keeps only compressors ``a`` and ``b`` of that run; a name held by two runs is an error, so say
+A column is one compressor of one run: ``DIR``, an `eval_success --out` folder, or a
+`sweep_success` JSON file, whose every point is a column named ``compressor:field=value``
+(``tome_uniform:retention=0.6``). ``DIR@a+b`` keeps only columns ``a`` and ``b`` of that run; a name held by two runs is an error, so say
 which run's to keep. ``--reference`` is compared with every other column; ``--focus`` (optional)
 with every column too, for "is DepthCache ahead of ToMe" on the same seeds.
 
