@@ -46,13 +46,13 @@ import argparse
 import json
 import os
 import pathlib
-import shlex
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import eval_success  # noqa: E402
+from common import command_seed, eval_success_records  # noqa: E402
 
 #: Table III's total ρ without the wrist pipeline, and Table I's with it.
 TARGET_NO_AUX = 0.88
@@ -236,14 +236,8 @@ def eval_point(directory: pathlib.Path) -> dict:
     """One `eval_success` run's point (its one compressor on every task of ``TASKS``), read from
     its per-task JSON files; refuses evaluation seeds and runs of another shape."""
     rows, settings = {}, None
-    for task in TASKS.split(","):
-        files = sorted(directory.glob(f"eval_success_{task}_*.json"))
-        if len(files) != 1:
-            raise SystemExit(f"--choose {directory}: expected one eval_success_{task}_*.json")
-        run = json.loads(files[0].read_text())
-        words = shlex.split(run["command"])
-        seed = words[words.index("--seed") + 1] if "--seed" in words else "0"  # its default
-        if int(seed) == 0:
+    for task, run in eval_success_records(directory, TASKS.split(","), "--choose").items():
+        if command_seed(run["command"]) == 0:
             raise SystemExit(f"--choose {directory}: {task} ran on the evaluation seeds")
         (name, row), *others = run["results"].items()
         if others:

@@ -7,6 +7,7 @@ import json
 import os
 import pathlib
 import re
+import shlex
 import subprocess
 import sys
 
@@ -81,3 +82,33 @@ def provenance() -> dict:
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "jax": jax.__version__,
     }
+
+
+def eval_success_records(directory: pathlib.Path, tasks, option: str) -> dict:
+    """{task: its JSON record} of one `eval_success --out` folder, which must hold exactly one
+    ``eval_success_<task>_*.json`` per task (``option`` names the flag that gave the folder)."""
+    records = {}
+    for task in tasks:
+        files = sorted(pathlib.Path(directory).glob(f"eval_success_{task}_*.json"))
+        if len(files) != 1:
+            raise SystemExit(
+                f"{option} {directory}: expected one eval_success_{task}_*.json, found {len(files)}"
+            )
+        records[task] = json.loads(files[0].read_text())
+    return records
+
+
+def command_seed(command: str) -> int:
+    """The ``--seed`` a driver's recorded command ran with (``--seed N`` or ``--seed=N``; 0, the
+    drivers' default, when absent).
+
+    >>> command_seed("python experiments/eval_success.py --seeds 32 --seed 7")
+    7
+    """
+    words = shlex.split(command)
+    for i, word in enumerate(words):
+        if word == "--seed" and i + 1 < len(words):
+            return int(words[i + 1])
+        if word.startswith("--seed="):
+            return int(word.split("=", 1)[1])
+    return 0

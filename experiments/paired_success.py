@@ -30,13 +30,12 @@ import argparse
 import json
 import math
 import pathlib
-import re
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import run_record, write_results  # noqa: E402
+from common import command_seed, eval_success_records, run_record, write_results  # noqa: E402
 
 TASKS = ("pick_place", "stack", "sort", "perturb")
 
@@ -67,12 +66,10 @@ def paired(reference: list[bool], other: list[bool]) -> dict:
 
 def seed_key(record: dict) -> tuple[int, int]:
     """(seeds, seed) of a record: its ``seed`` field, else ``--seed`` in its command (default 0)."""
-    found = re.search(r"--seed[= ](\d+)", record["command"])
     seeds = {result["seeds"] for result in record["results"].values()}
     if len(seeds) != 1:
         raise SystemExit(f"{record['command']}: several seed counts {sorted(seeds)}")
-    seed = record.get("seed", int(found.group(1)) if found else 0)
-    return seeds.pop(), seed
+    return seeds.pop(), record.get("seed", command_seed(record["command"]))
 
 
 def sweep_records(path: pathlib.Path) -> dict:
@@ -92,25 +89,14 @@ def sweep_records(path: pathlib.Path) -> dict:
     return records
 
 
-def eval_records(directory: pathlib.Path) -> dict:
-    """{task: the eval_success record} of one ``--out`` folder."""
-    records = {}
-    for task in TASKS:
-        files = sorted(directory.glob(f"eval_success_{task}_*.json"))
-        if len(files) != 1:
-            raise SystemExit(
-                f"--runs {directory}: expected one eval_success_{task}_*.json, found {len(files)}"
-            )
-        records[task] = json.loads(files[0].read_text())
-    return records
-
-
 def load_run(spec: str) -> tuple[str, dict]:
     """``PATH[@a+b]`` → (PATH, {task: record}) with only the named compressors; PATH is an
-    eval_success folder (`eval_records`) or a sweep_success ``.json`` (`sweep_records`)."""
+    eval_success folder (`common.eval_success_records`) or a sweep_success ``.json`` (`sweep_records`)."""
     path, _, names = spec.partition("@")
-    load = sweep_records if path.endswith(".json") else eval_records
-    records = load(pathlib.Path(path))
+    if path.endswith(".json"):
+        records = sweep_records(pathlib.Path(path))
+    else:
+        records = eval_success_records(pathlib.Path(path), TASKS, "--runs")
     for task, record in records.items() if names else ():
         missing = set(names.split("+")) - set(record["results"])
         if missing:
