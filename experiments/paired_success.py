@@ -11,7 +11,7 @@ task, with a success near the ceiling, is then read against the seeds that actua
 A column is one compressor of one run: ``DIR``, an `eval_success --out` folder, or a
 `sweep_success` JSON file, whose every point is a column named ``compressor:field=value``
 (``tome_uniform:retention=0.6``). ``DIR@a+b`` keeps only columns ``a`` and ``b`` of that run; a name held by two runs is an error, so say
-which run's to keep. ``--reference`` is compared with every other column; ``--focus`` (optional)
+which run's to keep, or rename one: ``DIR@depthcache=W05`` keeps column ``depthcache`` as ``W05``. ``--reference`` is compared with every other column; ``--focus`` (optional)
 with every column too, for "is DepthCache ahead of ToMe" on the same seeds.
 
 Usage::
@@ -97,13 +97,16 @@ def load_run(spec: str) -> tuple[str, dict]:
         records = sweep_records(pathlib.Path(path))
     else:
         records = eval_success_records(pathlib.Path(path), TASKS, "--runs")
+    kept = dict(item.partition("=")[::2] for item in names.split("+")) if names else {}
     for task, record in records.items() if names else ():
-        missing = set(names.split("+")) - set(record["results"])
+        missing = set(kept) - set(record["results"])
         if missing:
             raise SystemExit(
                 f"--runs {spec}: {task} has no {sorted(missing)}; it has {sorted(record['results'])}"
             )
-        record["results"] = {n: record["results"][n] for n in names.split("+")}
+        record["results"] = {alias or n: record["results"][n] for n, alias in kept.items()}
+        sources = record.get("sources", {})  # a sweep's per-point runs follow their new names
+        sources.update({alias: sources[n] for n, alias in kept.items() if alias and n in sources})
     return path, records
 
 
@@ -190,7 +193,9 @@ def markdown(record: dict) -> list[str]:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", required=True, help="DIR[@name+name],... (eval_success --out)")
+    parser.add_argument(
+        "--runs", required=True, help="DIR[@name[=alias]+...],... (eval_success --out)"
+    )
     parser.add_argument("--reference", default="identity")
     parser.add_argument("--focus", default=None, help="a second column to compare with all")
     parser.add_argument("--out", required=True)

@@ -85,6 +85,22 @@ def test_main_pairs_columns_of_two_runs_and_keeps_only_the_named_ones(paired, tm
     assert "| tome | 2 (−2/+0, p 0.5) |" in text
 
 
+def test_an_alias_pairs_two_runs_of_one_compressor(paired, tmp_path):
+    first = write_run(tmp_path / "a", {"identity": [1, 1, 1, 1], "depthcache": [1, 1, 0, 0]})
+    second = write_run(tmp_path / "b", {"depthcache": [1, 0, 1, 0]})
+    record = paired.main(
+        ["--runs", f"{first},{second}@depthcache=W05", "--reference", "depthcache"]
+        + ["--out", str(tmp_path / "out")]
+    )
+    assert record["sources"]["W05"]["dir"] == second
+    assert record["sources"]["depthcache"]["dir"] == first
+    # seed 1: depthcache succeeds, W05 fails (lost); seed 2 the other way (won); every task alike
+    cells = record["comparisons"]["depthcache"]["W05"]
+    assert {(cells[t]["successes"], cells[t]["lost"], cells[t]["won"]) for t in TASKS} == {
+        (2, 1, 1)
+    }
+
+
 def test_main_refuses_runs_that_cannot_pair(paired, tmp_path):
     first = write_run(tmp_path / "a", {"identity": [1, 1, 1, 1], "depthcache": [0, 0, 0, 0]})
     other_seeds = write_run(tmp_path / "b", {"tome": [1, 1, 1, 1]}, seed=7)
