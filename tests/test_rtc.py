@@ -224,6 +224,7 @@ def _plain_euler(velocity, noise, num_steps, unroll):
     return jax.lax.scan(lambda x, time: (step(x, time), None), noise, euler_times(num_steps))[0]
 
 
+@pytest.mark.full_optimisation  # XLA's optimiser makes the two programs' bits equal
 def test_zero_weights_are_plain_euler_bit_for_bit_on_the_linear_field():
     # The field is a jit argument, as a model's params are: a closed-over constant matrix may be
     # laid out otherwise once the backward pass reads it too, and its products then round apart.
@@ -366,6 +367,7 @@ RUNTIMES = {
 }
 
 
+@pytest.mark.full_optimisation
 @pytest.mark.parametrize(
     "name", ["reference", "fast", pytest.param("fast-unrolled", marks=pytest.mark.slow)]
 )
@@ -438,6 +440,7 @@ def policy_cpu():
     return config, models.load_openpi_params(folder, config)
 
 
+@pytest.mark.full_optimisation  # XLA's optimiser makes the two programs' bits equal
 def test_policy_cpu_without_guidance_is_plain_sampling_bit_for_bit(policy_cpu):
     config, params = policy_cpu
     inputs = _inputs(config, seed=4)
