@@ -72,13 +72,13 @@ def seed_key(record: dict) -> tuple[int, int]:
     return seeds.pop(), record.get("seed", command_seed(record["command"]))
 
 
-def sweep_records(path: pathlib.Path) -> dict:
+def sweep_records(path: pathlib.Path, tasks=TASKS) -> dict:
     """A `sweep_success` JSON as per-task records like eval_success's: one result per point,
     named ``compressor:field=value...`` after its settings; ``sources`` names each one's run."""
     sweep = json.loads(path.read_text())
     runs = sweep.get("merged_from") or [sweep]
     records = {}
-    for task in TASKS:
+    for task in tasks:
         record = records[task] = {"command": sweep["command"], "seed": sweep["seed"]}
         record.update(results={}, sources={})
         for point in sweep["tasks"][task]:
@@ -89,14 +89,14 @@ def sweep_records(path: pathlib.Path) -> dict:
     return records
 
 
-def load_run(spec: str) -> tuple[str, dict]:
+def load_run(spec: str, tasks=TASKS) -> tuple[str, dict]:
     """``PATH[@a+b]`` → (PATH, {task: record}) with only the named compressors; PATH is an
     eval_success folder (`common.eval_success_records`) or a sweep_success ``.json`` (`sweep_records`)."""
     path, _, names = spec.partition("@")
     if path.endswith(".json"):
-        records = sweep_records(pathlib.Path(path))
+        records = sweep_records(pathlib.Path(path), tasks)
     else:
-        records = eval_success_records(pathlib.Path(path), TASKS, "--runs")
+        records = eval_success_records(pathlib.Path(path), tasks, "--runs")
     kept = dict(item.partition("=")[::2] for item in names.split("+")) if names else {}
     for task, record in records.items() if names else ():
         missing = set(kept) - set(record["results"])
@@ -122,11 +122,11 @@ def outcomes(result: dict, where: str) -> list[bool]:
     return success
 
 
-def columns(specs: list[str]) -> dict:
+def columns(specs: list[str], tasks=TASKS) -> dict:
     """name → {task: [bool] per seed, "source": its run}; every column on the same seeds."""
     table, keys = {}, set()
     for spec in specs:
-        directory, records = load_run(spec)
+        directory, records = load_run(spec, tasks)
         for task, record in records.items():
             keys.add(seed_key(record))
             for name, result in record["results"].items():
@@ -149,12 +149,12 @@ def source(directory: str, record: dict, name: str) -> dict:
     return {"dir": directory, **run}
 
 
-def compare(table: dict, against: str) -> dict:
+def compare(table: dict, against: str, tasks=TASKS) -> dict:
     """Every other column against column ``against``, per task: `paired`."""
     if against not in table:
         raise SystemExit(f"no column {against!r}; the columns are {sorted(table)}")
     return {
-        name: {task: paired(table[against][task], column[task]) for task in TASKS}
+        name: {task: paired(table[against][task], column[task]) for task in tasks}
         for name, column in table.items()
         if name != against
     }
@@ -178,13 +178,13 @@ def markdown(record: dict) -> list[str]:
         lines += [
             f"## Against `{against}`",
             "",
-            "| column | " + " | ".join(TASKS) + " |",
-            "|---|" + "---|" * len(TASKS),
+            "| column | " + " | ".join(record["tasks"]) + " |",
+            "|---|" + "---|" * len(record["tasks"]),
         ]
         for name, cells in rows.items():
             text = [
                 f"{c['successes']} (−{c['lost']}/+{c['won']}, p {c['p']:.2g})"
-                for c in (cells[task] for task in TASKS)
+                for c in (cells[task] for task in record["tasks"])
             ]
             lines.append(f"| {name} | " + " | ".join(text) + " |")
         lines.append("")
@@ -198,13 +198,18 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--reference", default="identity")
     parser.add_argument("--focus", default=None, help="a second column to compare with all")
+    parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default all)")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
-    table = columns(args.runs.split(","))
+    tasks = tuple(args.tasks.split(","))
+    if set(tasks) - set(TASKS):
+        parser.error(f"--tasks: {sorted(set(tasks) - set(TASKS))} not among {TASKS}")
+    table = columns(args.runs.split(","), tasks)
     against = [args.reference] + ([args.focus] if args.focus else [])
     record = run_record("paired_success", __file__, argv)
+    record["tasks"] = list(tasks)
     record["sources"] = {name: column["source"] for name, column in table.items()}
-    record["comparisons"] = {name: compare(table, name) for name in against}
+    record["comparisons"] = {name: compare(table, name, tasks) for name in against}
     write_results(str(pathlib.Path(args.out) / "paired_success"), record, markdown(record))
     return record
 

@@ -101,6 +101,25 @@ def test_an_alias_pairs_two_runs_of_one_compressor(paired, tmp_path):
     }
 
 
+def test_tasks_pairs_runs_of_one_task(paired, tmp_path):
+    full = write_run(tmp_path / "a", {"identity": [1, 1, 1, 1]})
+    stack = tmp_path / "b"
+    stack.mkdir()  # a run of stack alone: `eval_success --tasks stack`
+    (tmp_path / "c").mkdir()
+    write_run(tmp_path / "c" / "x", {"depthcache": [1, 0, 0, 1]})
+    (tmp_path / "c" / "x" / "eval_success_stack_cpu.json").rename(
+        stack / "eval_success_stack_cpu.json"
+    )
+    out = ["--out", str(tmp_path / "out")]
+    record = paired.main(["--runs", f"{full},{stack}", "--tasks", "stack", *out])
+    assert record["tasks"] == ["stack"]
+    cell = record["comparisons"]["identity"]["depthcache"]
+    assert list(cell) == ["stack"] and (cell["stack"]["lost"], cell["stack"]["won"]) == (2, 0)
+    assert "| column | stack |" in (tmp_path / "out" / "paired_success.md").read_text()
+    with pytest.raises(SystemExit, match="expected one eval_success_pick_place"):
+        paired.main(["--runs", f"{full},{stack}", *out])
+
+
 def test_main_refuses_runs_that_cannot_pair(paired, tmp_path):
     first = write_run(tmp_path / "a", {"identity": [1, 1, 1, 1], "depthcache": [0, 0, 0, 0]})
     other_seeds = write_run(tmp_path / "b", {"tome": [1, 1, 1, 1]}, seed=7)
