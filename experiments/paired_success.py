@@ -10,9 +10,11 @@ task, with a success near the ceiling, is then read against the seeds that actua
 
 A column is one compressor of one run: ``DIR``, an `eval_success --out` folder, or a
 `sweep_success` JSON file, whose every point is a column named ``compressor:field=value``
-(``tome_uniform:retention=0.6``). ``DIR@a+b`` keeps only columns ``a`` and ``b`` of that run; a name held by two runs is an error, so say
-which run's to keep, or rename one: ``DIR@depthcache=W05`` keeps column ``depthcache`` as ``W05``. ``--reference`` is compared with every other column; ``--focus`` (optional)
-with every column too, for "is DepthCache ahead of ToMe" on the same seeds.
+(``tome_uniform:retention=0.6``). ``DIR@a+b`` keeps only columns ``a`` and ``b`` of that run. A
+name held by two runs is an error, so say which run's to keep, or rename one: ``DIR@depthcache=W05``
+keeps column ``depthcache`` as ``W05``. ``--reference`` is compared with every other column;
+``--focus`` (optional) with every column too, for "is DepthCache ahead of ToMe" on the same seeds.
+``--tasks`` pairs some tasks only (runs of ``eval_success --tasks stack``, say).
 
 Usage::
 
@@ -90,8 +92,9 @@ def sweep_records(path: pathlib.Path, tasks=TASKS) -> dict:
 
 
 def load_run(spec: str, tasks=TASKS) -> tuple[str, dict]:
-    """``PATH[@a+b]`` → (PATH, {task: record}) with only the named compressors; PATH is an
-    eval_success folder (`common.eval_success_records`) or a sweep_success ``.json`` (`sweep_records`)."""
+    """``PATH[@a[=alias]+b]`` → (PATH, {task: record}) with only the named compressors, renamed
+    where an alias is given; PATH is an eval_success folder (`common.eval_success_records`) or a
+    sweep_success ``.json`` (`sweep_records`)."""
     path, _, names = spec.partition("@")
     if path.endswith(".json"):
         records = sweep_records(pathlib.Path(path), tasks)

@@ -1,5 +1,6 @@
 """Test session setup: CPU, hypothesis profiles (``HYPOTHESIS_PROFILE``: ``ci`` by default, fixed
-examples; ``random`` for local search), the XLA:CPU flag MJX arms need, and XLA's optimisation level.
+examples; ``random`` for local search), the XLA:CPU flag MJX arms need, and XLA's optimisation
+level.
 
 Most of the suite's time is XLA compiling small programs, so tests compile with XLA:CPU's backend
 optimisations off (`FAST_COMPILE`, about half the suite's time on 2 cores). Every comparison of two
