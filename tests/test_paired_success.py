@@ -41,10 +41,10 @@ def test_paired_counts_the_seeds_that_differ_each_way(paired):
         paired.paired(reference, other[:2])
 
 
-def write_run(directory, results, seed=0, seeds=4):
+def write_run(directory, results, seed=0, seeds=4, tasks=TASKS):
     """One eval_success file per task; ``results``: name → per-seed successes (same every task)."""
     directory.mkdir(parents=True)
-    for task in TASKS:
+    for task in tasks:
         record = {
             "command": f"python experiments/eval_success.py --seeds {seeds} --seed {seed}",
             "git_commit": "abc",
@@ -103,13 +103,8 @@ def test_an_alias_pairs_two_runs_of_one_compressor(paired, tmp_path):
 
 def test_tasks_pairs_runs_of_one_task(paired, tmp_path):
     full = write_run(tmp_path / "a", {"identity": [1, 1, 1, 1]})
-    stack = tmp_path / "b"
-    stack.mkdir()  # a run of stack alone: `eval_success --tasks stack`
-    (tmp_path / "c").mkdir()
-    write_run(tmp_path / "c" / "x", {"depthcache": [1, 0, 0, 1]})
-    (tmp_path / "c" / "x" / "eval_success_stack_cpu.json").rename(
-        stack / "eval_success_stack_cpu.json"
-    )
+    # a run of stack alone: `eval_success --tasks stack`
+    stack = write_run(tmp_path / "b", {"depthcache": [1, 0, 0, 1]}, tasks=("stack",))
     out = ["--out", str(tmp_path / "out")]
     record = paired.main(["--runs", f"{full},{stack}", "--tasks", "stack", *out])
     assert record["tasks"] == ["stack"]
